@@ -1,0 +1,42 @@
+# vla_adapter: one virtual environment at .venv/, everything the tests, recipes and `make eval` need.
+PYTHON ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+# Caches stay inside the project (never the user's home folder).
+export HF_HOME := $(CURDIR)/.cache/huggingface
+export MESA_SHADER_CACHE_DIR := $(CURDIR)/.cache/mesa
+export MUJOCO_GL ?= egl
+export TOKENIZERS_PARALLELISM := false
+
+.PHONY: install test test-fast lint format clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	@# IMPORTANT: the CPU torch first, so nothing below resolves a CUDA build.
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e ".[all]"
+	@touch $(STAMP)
+
+# The full suite (what CI runs).
+test: install
+	$(PY) -m pytest -q
+
+# The inner loop: skips the slow end-to-end checks.
+test-fast: install
+	$(PY) -m pytest -q -m "not slow"
+
+lint: install
+	$(VENV)/bin/ruff check vla_adapter tests recipes eval
+	$(VENV)/bin/ruff format --check vla_adapter tests recipes eval
+
+format: install
+	$(VENV)/bin/ruff format vla_adapter tests recipes eval
+	$(VENV)/bin/ruff check --fix vla_adapter tests recipes eval
+
+clean:
+	rm -rf $(VENV) .cache build *.egg-info

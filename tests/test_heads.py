@@ -1,0 +1,241 @@
+"""Every head through the public interface: shapes, masks, determinism, step counts, learning, bad input."""
+
+import pytest
+import torch
+
+from vla_adapter.heads import HEADS, BackboneFeatures, make_head
+from vla_adapter.heads.flow import euler_integrate, one_step_estimate
+
+B, K, L, D, H, A, S = 4, 3, 6, 32, 4, 3, 2
+SMALL = {
+    "pi": {"width": 32, "num_layers": 3},
+    "groot": {"width": 32, "num_blocks": 4, "num_context_layers": 1, "num_future_tokens": 2},
+    "flow_inn": {
+        "velocity": {"width": 32, "num_blocks": 4, "num_context_layers": 1, "num_future_tokens": 2},
+        "inn_hidden": 32,
+        "adapter_cond_dim": 16,
+    },
+}
+DEFAULT_STEPS = {"pi": 10, "groot": 4, "flow_inn": 1}
+
+
+def head(name, **extra):
+    return make_head(name, action_dim=A, horizon=H, feature_dim=D, state_dim=S, **{**SMALL[name], **extra})
+
+
+def features(b=B, length=L):
+    mask = torch.ones(b, length, dtype=torch.bool)
+    mask[0, -2:] = False  # one sample with padding
+    return BackboneFeatures(torch.randn(b, K, length, D), mask)
+
+
+def test_registry_and_defaults():
+    assert set(HEADS) == {"pi", "groot", "flow_inn"}
+    for name, steps in DEFAULT_STEPS.items():
+        assert make_head(name, action_dim=A, horizon=H, feature_dim=D).config.num_steps == steps
+    assert make_head("pi", action_dim=A, horizon=H, feature_dim=D).config.time_schedule == "openpi_beta"
+    assert make_head("groot", action_dim=A, horizon=H, feature_dim=D).config.time_schedule == "groot_beta"
+    assert make_head("flow_inn", action_dim=A, horizon=H, feature_dim=D).config.time_schedule == "uniform"
+
+
+@pytest.mark.parametrize("name", sorted(HEADS))
+def test_shapes_and_loss_parts(name):
+    h = head(name)
+    f, actions, state = features(), torch.randn(B, H, A), torch.randn(B, S)
+    out = h.compute_loss(f, actions, state)
+    assert out["loss"].dim() == 0 and torch.isfinite(out["loss"])
+    assert "flow_loss" in out
+    if name == "flow_inn":
+        assert {"recon_loss", "latent_loss"} <= set(out)
+    out["loss"].backward()
+    assert all(p.grad is not None for p in h.parameters() if p.requires_grad)
+    assert h.sample_actions(f, state).shape == (B, H, A)
+
+
+@pytest.mark.parametrize("name", sorted(HEADS))
+def test_padding_is_masked_out(name):
+    h = head(name)
+    f, actions, state = features(), torch.randn(B, H, A), torch.randn(B, S)
+    mask = torch.ones(B, H, dtype=torch.bool)
+    mask[1, -2:] = False
+    changed = actions.clone()
+    changed[1, -2:] = 1e3  # padded steps hold garbage
+    torch.manual_seed(1)
+    ref = h.compute_loss(f, actions, state, mask)["loss"]
+    torch.manual_seed(1)
+    got = h.compute_loss(f, changed, state, mask)["loss"]
+    assert torch.allclose(ref, got)
+    torch.manual_seed(1)
+    assert not torch.allclose(h.compute_loss(f, changed, state)["loss"], ref)
+    # (B, H, A) masks work too: masking one dim everywhere
+    dim_mask = torch.ones(B, H, A, dtype=torch.bool)
+    dim_mask[..., -1] = False
+    changed = actions.clone()
+    changed[..., -1] = 1e3
+    torch.manual_seed(1)
+    a = h.compute_loss(f, actions, state, dim_mask)["flow_loss"]
+    torch.manual_seed(1)
+    assert torch.allclose(a, h.compute_loss(f, changed, state, dim_mask)["flow_loss"])
+
+
+@pytest.mark.parametrize("name", sorted(HEADS))
+def test_sampling_is_deterministic_given_noise(name):
+    h = head(name).eval()
+    f, state, noise = features(), torch.randn(B, S), torch.randn(B, H, A)
+    a1 = h.sample_actions(f, state, num_steps=3, noise=noise)
+    torch.manual_seed(123)
+    a2 = h.sample_actions(f, state, num_steps=3, noise=noise)
+    assert torch.equal(a1, a2)
+    assert not torch.allclose(a1, h.sample_actions(f, state, num_steps=3, noise=torch.randn(B, H, A)))
+
+
+def _count_calls(modules):
+    counter = {"n": 0}
+
+    def hook(*_):
+        counter["n"] += 1
+
+    handles = [m.register_forward_hook(hook) for m in modules]
+    return counter, handles
+
+
+@pytest.mark.parametrize("name", sorted(HEADS))
+def test_default_steps_and_context_computed_once(name):
+    h = head(name).eval()
+    f, state = features(), torch.randn(B, S)
+    steps, h1 = _count_calls([h.net])
+    ctx_proj = [m.ctx_kv for m in h.net.modules() if getattr(m, "ctx_kv", None) is not None]
+    assert ctx_proj
+    kv, h2 = _count_calls(ctx_proj)
+    h.sample_actions(f, state)
+    assert steps["n"] == DEFAULT_STEPS[name]
+    assert kv["n"] == len(ctx_proj)  # each projection once per call
+    steps["n"] = kv["n"] = 0
+    h.sample_actions(f, state, num_steps=7)
+    assert steps["n"] == 7 and kv["n"] == len(ctx_proj)
+    for handle in h1 + h2:
+        handle.remove()
+
+
+def test_flow_inn_multistep_is_euler_then_adapter():
+    h = head("flow_inn").eval()
+    with torch.no_grad():
+        for net in h.inn.nets:  # a non-trivial adapter
+            net[-1].weight.normal_(std=0.3)
+    f, state, noise = features(), torch.randn(B, S), torch.randn(B, H, A)
+    n = 4
+    got = h.sample_actions(f, state, num_steps=n, noise=noise)
+    ctx = h.encode(f, state)
+    x = euler_integrate(lambda x, t: h.velocity(x, t, ctx), noise, n - 1)  # to t = (n-1)/n in n-1 steps of 1/n?
+    # euler_integrate(n - 1) uses steps of 1/(n-1); redo it with steps of 1/n explicitly:
+    x = noise
+    for i in range(n - 1):
+        t = torch.full((B,), i / n)
+        x = x + h.velocity(x, t, ctx) / n
+    t = torch.full((B,), (n - 1) / n)
+    x_hat = one_step_estimate(x, h.velocity(x, t, ctx), t)
+    expected = h.adapt(x_hat, ctx["adapter_cond"])[0]
+    assert torch.allclose(got, expected, atol=1e-5)
+    # the adapter output lies on g⁻¹ of the sphere
+    y = h.inn(got.reshape(B, -1), ctx["adapter_cond"])
+    assert torch.allclose(y.norm(dim=-1), torch.ones(B), atol=1e-4)
+
+
+@pytest.mark.parametrize(
+    "name,options",
+    [
+        ("pi", {"time_conditioning": "adanorm"}),
+        ("flow_inn", {"velocity_net": "pi", "velocity": {"width": 32, "num_layers": 3}}),
+        ("flow_inn", {"zero_noise": True, "time_embedding": False}),
+        ("flow_inn", {"condition_adapter": False, "inn_partition": "permute", "alpha": 0.5}),
+    ],
+)
+def test_options(name, options):
+    h = head(name, **options)
+    f, actions, state = features(), torch.randn(B, H, A), torch.randn(B, S)
+    assert torch.isfinite(h.compute_loss(f, actions, state)["loss"])
+    h.eval()
+    a = h.sample_actions(f, state)
+    assert a.shape == (B, H, A)
+    if options.get("zero_noise"):  # x0 = 0: sampling needs no noise to be deterministic
+        assert torch.equal(a, h.sample_actions(f, state))
+    if options.get("time_embedding") is False:
+        ctx, x = h.encode(f, state), torch.randn(B, H, A)
+        assert torch.equal(h.velocity(x, torch.zeros(B), ctx), h.velocity(x, torch.full((B,), 0.7), ctx))
+
+
+def test_bad_input():
+    with pytest.raises(ValueError, match=r"unknown head 'flow-inn' \(did you mean 'flow_inn'\?\).*groot, pi"):
+        make_head("flow-inn", action_dim=A, horizon=H, feature_dim=D)
+    with pytest.raises(ValueError, match="unknown option.*'widht'"):
+        make_head("pi", action_dim=A, horizon=H, feature_dim=D, widht=3)
+    with pytest.raises(ValueError, match="time_conditioning.*'film'"):
+        make_head("pi", action_dim=A, horizon=H, feature_dim=D, time_conditioning="film")
+    with pytest.raises(ValueError, match="action_dim must be > 0"):
+        make_head("groot", action_dim=0, horizon=H, feature_dim=D)
+    with pytest.raises(ValueError, match="unknown velocity option.*'depth'"):
+        make_head("flow_inn", action_dim=A, horizon=H, feature_dim=D, velocity={"depth": 2})
+    with pytest.raises(ValueError, match="num_heads"):
+        make_head("groot", action_dim=A, horizon=H, feature_dim=D, width=30, num_heads=4)
+    h = head("pi")
+    f = features()
+    with pytest.raises(ValueError, match=r"actions must be \(B, H, A\) = \(4, 4, 3\), got \(4, 4, 5\)"):
+        h.compute_loss(f, torch.randn(B, H, 5), torch.randn(B, S))
+    with pytest.raises(ValueError, match="state_dim=2 but got no state"):
+        h.compute_loss(f, torch.randn(B, H, A))
+    with pytest.raises(ValueError, match=r"state must be \(B, S\)"):
+        h.sample_actions(f, torch.randn(B, S + 1))
+    bad = torch.randn(B, H, A)
+    bad[0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        h.compute_loss(f, bad, torch.randn(B, S))
+    with pytest.raises(ValueError, match="NaN"):
+        h.compute_loss(f, torch.randn(B, H, A), torch.tensor([[float("inf"), 0.0]] * B))
+    with pytest.raises(ValueError, match="features"):
+        h.compute_loss(BackboneFeatures(torch.randn(B, 2, L, D), torch.ones(B, L)), torch.randn(B, H, A), torch.randn(B, S))
+
+
+# --------------------------------------------------------------------------- learning
+NUM_CLASSES = 8
+
+
+def _problem():
+    g = torch.Generator().manual_seed(0)
+    emb = torch.randn(NUM_CLASSES, K, L, D, generator=g)  # one "observation" per class
+    targets = torch.rand(NUM_CLASSES, H, A, generator=g) * 2 - 1  # the chunk each class asks for
+    states = torch.randn(NUM_CLASSES, S, generator=g)
+    return emb, targets, states
+
+
+def _fixed_loss(h, emb, targets, states) -> float:
+    """The loss on every class x 8 draws of (t, noise) fixed by a seed: comparable before and after."""
+    with torch.random.fork_rng():
+        torch.manual_seed(7)
+        c = torch.arange(NUM_CLASSES).repeat(8)
+        with torch.no_grad():
+            f = BackboneFeatures(emb[c], torch.ones(len(c), L, dtype=torch.bool))
+            return h.compute_loss(f, targets[c], states[c])["loss"].item()
+
+
+@pytest.mark.parametrize("name", sorted(HEADS))
+def test_each_head_learns_a_conditional_problem(name):
+    emb, targets, states = _problem()
+    h = head(name)
+    opt = torch.optim.AdamW(h.parameters(), lr=3e-3)
+    mask = torch.ones(16, L, dtype=torch.bool)
+    before = _fixed_loss(h, emb, targets, states)
+    for _ in range(400):
+        c = torch.randint(0, NUM_CLASSES, (16,))
+        f = BackboneFeatures(emb[c] + 0.05 * torch.randn(16, K, L, D), mask)
+        loss = h.compute_loss(f, targets[c], states[c])["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after = _fixed_loss(h, emb, targets, states)
+    h.eval()
+    with torch.no_grad():
+        pred = h.sample_actions(BackboneFeatures(emb, torch.ones(NUM_CLASSES, L, dtype=torch.bool)), states)
+    err, var = (pred - targets).pow(2).mean().item(), targets.var().item()
+    print(f"{name}: loss {before:.3f} -> {after:.4f}; sampled MSE {err:.4f} at {DEFAULT_STEPS[name]} steps (var {var:.3f})")
+    assert after < before / 10, f"{name}: loss {before:.3f} -> {after:.4f}"
+    assert err < 0.1 * var

@@ -1,0 +1,67 @@
+"""Typed configuration of a policy. Every field has a default that works offline."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from vla_adapter.data.normalize import NORM_MODES
+
+FINETUNE_MODES = ("full", "frozen")
+
+
+@dataclass
+class PolicyConfig:
+    head: str = "flow_inn"  # registered head name: 'pi' | 'groot' | 'flow_inn'
+    head_options: dict = field(default_factory=dict)  # the head's own config fields (see vla_adapter.heads)
+    action_dim: int = 7  # A: LIBERO's 6 end-effector deltas + gripper
+    state_dim: int = 8  # S: LIBERO's eef position (3), axis-angle (3), gripper joints (2); 0 = no state
+    horizon: int = 8  # H: actions predicted per chunk
+    n_action_steps: int = 8  # actions executed from each chunk before predicting again (<= horizon)
+    backbone: str = "tiny-qwen3-vl"  # 'tiny-qwen3-vl' (random init, offline) or a hub id / local folder
+    backbone_options: dict = field(default_factory=dict)  # overrides for the tiny builder (e.g. num_hidden_layers)
+    layers: list[int] = field(default_factory=lambda: [-3, -2, -1])  # tapped backbone layers, negative from the end
+    image_keys: list[str] = field(
+        default_factory=lambda: ["observation.images.image", "observation.images.wrist_image"]
+    )  # cameras, in the order the backbone sees them
+    image_size: int = 128  # each camera is resized to image_size² pixels by the processor
+    state_key: str = "observation.state"  # batch / observation key of the robot state
+    action_key: str = "action"  # batch key of the action chunk (B, H, A)
+    task_key: str = "task"  # batch / observation key of the instructions (list of B strings)
+    finetune: str = "full"  # 'full' (train backbone and head) | 'frozen' (backbone without grad)
+    normalization: dict = field(
+        default_factory=lambda: {"observation.state": "mean_std", "action": "mean_std"}
+    )  # mode per key: 'mean_std' | 'min_max' | 'quantile' | 'identity'
+    raw_dims: dict = field(default_factory=dict)  # dims per key left in robot units, e.g. {"action": [6]}
+    seed: int = 0  # seed of the random-init weights
+
+    def __post_init__(self):
+        for name in ("action_dim", "horizon", "n_action_steps", "image_size"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"PolicyConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.state_dim < 0:
+            raise ValueError(f"PolicyConfig.state_dim must be >= 0, got {self.state_dim}")
+        if self.n_action_steps > self.horizon:
+            raise ValueError(f"PolicyConfig.n_action_steps ({self.n_action_steps}) must be <= horizon ({self.horizon})")
+        if self.finetune not in FINETUNE_MODES:
+            raise ValueError(f"PolicyConfig.finetune must be one of {FINETUNE_MODES}, got {self.finetune!r}")
+        if not self.image_keys:
+            raise ValueError("PolicyConfig.image_keys must name at least one camera")
+        if not self.layers:
+            raise ValueError("PolicyConfig.layers must name at least one backbone layer")
+        self.layers = [int(i) for i in self.layers]
+        self.image_keys = list(self.image_keys)
+        for key, mode in self.normalization.items():
+            if mode not in NORM_MODES:
+                raise ValueError(f"PolicyConfig.normalization[{key!r}] must be one of {NORM_MODES}, got {mode!r}")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> PolicyConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown PolicyConfig field(s) {unknown}")
+        return cls(**d)

@@ -1,0 +1,188 @@
+"""Flow-matching math shared by every head, in the project's one convention (the paper's).
+
+    x_t = (1 - t) x0 + t x1        x0 ~ noise at t = 0, x1 = data at t = 1
+    target velocity  u = x1 - x0   integrate dx/dt = v(x_t, t) from t = 0 to t = 1
+
+IMPORTANT: openpi puts noise at t = 1 (x_t = t * noise + (1 - t) * actions, velocity noise - actions);
+its time is converted here with ``t_ours = 1 - t_openpi``. GR00T N1.5 already uses our convention.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from vla_adapter.heads.base import ActionHead, BackboneFeatures, HeadConfig, check_choice, expand_action_mask
+
+TIME_SCHEDULES = ("uniform", "openpi_beta", "groot_beta")
+
+
+def sample_time(
+    schedule: str,
+    batch_size: int,
+    *,
+    alpha: float = 1.5,
+    beta: float = 1.0,
+    s: float = 0.999,
+    device=None,
+) -> torch.Tensor:  # (B,) in [0, 1], our convention
+    """Training times.
+
+    - ``uniform``: t ~ U[0, 1] (the paper).
+    - ``openpi_beta``: openpi samples t_pi = s * Beta(alpha, beta) + (1 - s) with noise at t_pi = 1, so
+      Beta(1.5, 1) leans to the noisy end; in our convention t = 1 - t_pi = s * (1 - Beta).
+    - ``groot_beta``: GR00T N1.5 samples t = (s - Beta(alpha, beta)) / s, also leaning to the noisy end
+      (t = 0 here); the few values below 0 are clipped.
+    """
+    if schedule == "uniform":
+        return torch.rand(batch_size, device=device)
+    if schedule not in TIME_SCHEDULES:
+        raise ValueError(f"unknown time schedule {schedule!r}; known: {', '.join(TIME_SCHEDULES)}")
+    b = torch.distributions.Beta(torch.tensor(alpha), torch.tensor(beta)).sample((batch_size,)).to(device)
+    if schedule == "openpi_beta":
+        return s * (1.0 - b)
+    return ((s - b) / s).clamp(0.0, 1.0)
+
+
+def openpi_to_ours(t_openpi: torch.Tensor) -> torch.Tensor:
+    """openpi's time (noise at 1) -> ours (noise at 0)."""
+    return 1.0 - t_openpi
+
+
+def interpolate(x0: torch.Tensor, x1: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """x_t = (1 - t) x0 + t x1, with t (B,) broadcast over (B, ...)."""
+    t = t.view(-1, *([1] * (x1.dim() - 1))).to(x1.dtype)
+    return (1.0 - t) * x0 + t * x1
+
+
+def velocity_target(x0: torch.Tensor, x1: torch.Tensor) -> torch.Tensor:
+    return x1 - x0
+
+
+def one_step_estimate(x_t: torch.Tensor, v: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """x̂ = x_t + (1 - t) v: where the flow lands at t = 1 if the velocity stays v (the paper, Eq. 8)."""
+    t = t.view(-1, *([1] * (x_t.dim() - 1))).to(x_t.dtype)
+    return x_t + (1.0 - t) * v
+
+
+def euler_integrate(
+    velocity: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],  # (x (B, ...), t (B,)) -> v
+    x0: torch.Tensor,
+    num_steps: int,
+) -> torch.Tensor:
+    """Euler from t = 0 to t = 1 in ``num_steps`` equal steps; returns x at t = 1.
+
+    The last step, from t = (N-1)/N, equals the one-step estimate x̂ there, so a flow head with an
+    adapter integrates to t = (N-1)/N and applies ``one_step_estimate`` + adapter: the same arithmetic.
+    """
+    if num_steps < 1:
+        raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+    x = x0
+    dt = 1.0 / num_steps
+    for i in range(num_steps):
+        t = torch.full((x.shape[0],), i * dt, device=x.device, dtype=x.dtype)  # (B,)
+        x = x + dt * velocity(x, t)
+    return x
+
+
+def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean squared error over the entries where ``mask`` (same shape, float) is 1."""
+    err = (pred - target).pow(2) * mask
+    return err.sum() / mask.sum().clamp_min(1.0)
+
+
+# ---------------------------------------------------------------------------------------------------
+# The flow-matching head: loss and sampling around a velocity network. Heads differ in the network
+# (and, for flow + INN, in what happens after integration), not in this loop.
+
+
+@dataclass
+class FlowHeadConfig(HeadConfig):
+    num_steps: int = 10  # default inference steps (sample_actions(num_steps=None))
+    time_schedule: str = "uniform"  # training times: 'uniform' | 'openpi_beta' | 'groot_beta'
+    time_beta_alpha: float = 1.5  # Beta(alpha, beta) of the beta schedules
+    time_beta_beta: float = 1.0
+    time_s: float = 0.999  # s of the beta schedules (keeps t away from the data end)
+    time_embedding: bool = True  # False: the network sees t = 0 always (the paper's point-cloud setting)
+    zero_noise: bool = False  # True: x0 = 0 instead of Gaussian noise, in training and sampling
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.num_steps < 1:
+            raise ValueError(f"{type(self).__name__}.num_steps must be >= 1, got {self.num_steps}")
+        check_choice(self, "time_schedule", TIME_SCHEDULES)
+        if not (self.time_beta_alpha > 0 and self.time_beta_beta > 0 and 0 < self.time_s <= 1):
+            raise ValueError(
+                f"{type(self).__name__}: need time_beta_alpha > 0, time_beta_beta > 0 and 0 < time_s <= 1, got "
+                f"{self.time_beta_alpha}, {self.time_beta_beta}, {self.time_s}"
+            )
+
+
+class VelocityNet(nn.Module):
+    """v(x_t, t | o). ``encode`` runs once per call on the features; ``forward`` once per step."""
+
+    def encode(self, features: BackboneFeatures, state: torch.Tensor | None) -> dict:
+        raise NotImplementedError
+
+    def forward(self, x_t: torch.Tensor, t: torch.Tensor, ctx: dict) -> torch.Tensor:  # (B, H, A), (B,) -> (B, H, A)
+        raise NotImplementedError
+
+
+class FlowMatchingHead(ActionHead):
+    """Trains v to match x1 - x0 and samples by Euler integration from t = 0 to 1."""
+
+    config: FlowHeadConfig
+    net: VelocityNet
+
+    def initial_noise(self, like: torch.Tensor) -> torch.Tensor:
+        return torch.zeros_like(like) if self.config.zero_noise else torch.randn_like(like)
+
+    def velocity(self, x_t: torch.Tensor, t: torch.Tensor, ctx: dict) -> torch.Tensor:
+        return self.net(x_t, t if self.config.time_embedding else torch.zeros_like(t), ctx)
+
+    def encode(self, features: BackboneFeatures, state: torch.Tensor | None) -> dict:
+        """Everything derived from the features (key/values, pooled conditioning): once per call."""
+        return self.net.encode(features, state)
+
+    def compute_loss(self, features, actions, state=None, action_mask=None):
+        self.check_inputs(features, state, actions)
+        cfg = self.config
+        mask = expand_action_mask(action_mask, actions)  # (B, H, A) float
+        ctx = self.encode(features, state)
+        x1 = actions * mask  # (B, H, A); padded entries -> 0 so their values never reach the network
+        x0 = self.initial_noise(x1)
+        t = sample_time(
+            cfg.time_schedule, x1.shape[0], alpha=cfg.time_beta_alpha, beta=cfg.time_beta_beta, s=cfg.time_s,
+            device=x1.device,
+        ).to(x1.dtype)  # (B,)
+        x_t = interpolate(x0, x1, t)
+        v = self.velocity(x_t, t, ctx)  # (B, H, A)
+        flow_loss = masked_mse(v, velocity_target(x0, x1), mask)
+        return self.loss_terms(flow_loss, x_t=x_t, t=t, v=v, x1=x1, mask=mask, ctx=ctx)
+
+    def loss_terms(self, flow_loss, **_) -> dict[str, torch.Tensor]:
+        return {"loss": flow_loss, "flow_loss": flow_loss.detach()}
+
+    def sample_actions(self, features, state=None, num_steps=None, noise=None):
+        """``noise`` (B, H, A) is x0 when given (same noise -> same actions); else zeros or Gaussian."""
+        self.check_inputs(features, state)
+        cfg = self.config
+        num_steps = cfg.num_steps if num_steps is None else int(num_steps)
+        b = features.hidden.shape[0]
+        shape = (b, cfg.horizon, cfg.action_dim)
+        if noise is None:
+            x0 = self.initial_noise(features.hidden.new_empty(shape))
+        elif tuple(noise.shape) != shape:
+            raise ValueError(f"noise must be (B, H, A) = {shape}, got {tuple(noise.shape)}")
+        else:
+            x0 = noise.to(features.hidden.dtype)
+        ctx = self.encode(features, state)  # once per call, whatever num_steps is
+        x1 = euler_integrate(lambda x, t: self.velocity(x, t, ctx), x0, num_steps)
+        return self.finish(x1, ctx)
+
+    def finish(self, x: torch.Tensor, ctx: dict) -> torch.Tensor:
+        """What happens to the integrated chunk; flow + INN applies its adapter here."""
+        return x

@@ -1,0 +1,110 @@
+"""Flow matching + INN adapter: the paper's head (Section 2.3), one step by default.
+
+A velocity network v(x_t, t | o) (the GR00T-style DiT by default, the Pi-style expert as an option)
+gives the one-step estimate x̂ = x_t + (1 - t) v. An additive-coupling INN g maps it to a latent,
+which is projected onto the sphere and mapped back:
+
+    y = g(x̂),  ỹ = r * y / ||y||,  x_pre = g⁻¹(ỹ)   (x_pre is the action chunk; the paper has r = 1)
+
+Loss: ||x_pre - x1||² + ||ỹ - g(x1)||² + alpha * L_FM. The INN acts on the flattened chunk (H * A).
+With N > 1 steps, Euler runs to t = (N-1)/N, the one-step estimate from there equals the last Euler
+step, and the adapter is applied to the result.
+
+Masking: the data-space and flow terms are masked per entry; the latent term mixes all entries of a
+chunk, so it is averaged over the chunks that have no padding (documented choice).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from vla_adapter.heads.base import check_choice, check_positive, register_head
+from vla_adapter.heads.flow import FlowHeadConfig, FlowMatchingHead, masked_mse, one_step_estimate
+from vla_adapter.heads.groot import GrootDiT, GrootHeadConfig
+from vla_adapter.heads.inn import PARTITIONS, AdditiveCouplingINN
+from vla_adapter.heads.pi import PiExpert, PiHeadConfig
+
+VELOCITY_NETS = {"groot": (GrootHeadConfig, GrootDiT), "pi": (PiHeadConfig, PiExpert)}
+# Fields of the velocity network's config that belong to the flow, not to the network: taken from here.
+_FLOW_FIELDS = {f.name for f in dataclasses.fields(FlowHeadConfig)}
+
+
+@dataclass
+class FlowINNHeadConfig(FlowHeadConfig):
+    velocity_net: str = "groot"  # the velocity network: 'groot' (DiT) | 'pi' (action expert)
+    velocity: dict = field(default_factory=dict)  # its architecture options (e.g. {"width": 128, "num_blocks": 4})
+    inn_blocks: int = 4  # additive coupling blocks
+    inn_hidden: int = 256  # width of each coupling network
+    inn_partition: str = "alternate"  # 'alternate' | 'permute'
+    condition_adapter: bool = True  # condition the INN on pooled backbone features (the paper's LIBERO setting)
+    adapter_cond_dim: int = 64  # size of that conditioning vector
+    sphere_radius: float = 1.0  # r of the latent sphere (the paper normalizes to the unit sphere)
+    alpha: float = 1.0  # weight of the flow-matching loss
+    num_steps: int = 1  # default inference steps
+    time_schedule: str = "uniform"  # t ~ U[0, 1], as in the paper
+
+    def __post_init__(self):
+        super().__post_init__()
+        check_choice(self, "velocity_net", VELOCITY_NETS)
+        check_choice(self, "inn_partition", PARTITIONS)
+        check_positive(self, "inn_blocks", "inn_hidden", "adapter_cond_dim", "sphere_radius")
+        if self.alpha < 0:
+            raise ValueError(f"FlowINNHeadConfig.alpha must be >= 0, got {self.alpha}")
+        if self.horizon * self.action_dim < 2:
+            raise ValueError("FlowINNHeadConfig needs horizon * action_dim >= 2 for the INN")
+        self.velocity_config()  # validates the nested options now, with the network's own messages
+
+    def velocity_config(self):
+        net_config, _ = VELOCITY_NETS[self.velocity_net]
+        allowed = {f.name for f in dataclasses.fields(net_config)} - _FLOW_FIELDS
+        unknown = sorted(set(self.velocity) - allowed)
+        if unknown:
+            raise ValueError(f"unknown velocity option(s) {unknown} for {self.velocity_net!r}; options: {sorted(allowed)}")
+        shared = {f: getattr(self, f) for f in _FLOW_FIELDS}
+        return net_config(**shared, **self.velocity)
+
+
+@register_head("flow_inn")
+class FlowINNHead(FlowMatchingHead):
+    config_class = FlowINNHeadConfig
+
+    def __init__(self, config: FlowINNHeadConfig):
+        super().__init__(config)
+        _, net_class = VELOCITY_NETS[config.velocity_net]
+        self.net = net_class(config.velocity_config())
+        dim = config.horizon * config.action_dim
+        cond_dim = config.adapter_cond_dim if config.condition_adapter else 0
+        self.adapter_cond = nn.Linear(config.feature_dim, cond_dim) if cond_dim else None
+        self.inn = AdditiveCouplingINN(
+            dim, num_blocks=config.inn_blocks, hidden=config.inn_hidden, cond_dim=cond_dim,
+            partition=config.inn_partition,
+        )
+
+    def encode(self, features, state):
+        ctx = super().encode(features, state)
+        ctx["adapter_cond"] = self.adapter_cond(features.pooled(-1)) if self.adapter_cond is not None else None
+        return ctx
+
+    def adapt(self, x_hat: torch.Tensor, cond) -> tuple[torch.Tensor, torch.Tensor]:
+        """x̂ (B, H, A) -> (x_pre (B, H, A), ỹ (B, H*A))."""
+        b = x_hat.shape[0]
+        y = self.inn(x_hat.reshape(b, -1), cond)  # (B, H*A)
+        y_sphere = self.config.sphere_radius * y / y.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        return self.inn.inverse(y_sphere, cond).view_as(x_hat), y_sphere
+
+    def loss_terms(self, flow_loss, *, x_t, t, v, x1, mask, ctx):
+        cond = ctx["adapter_cond"]
+        x_pre, y_sphere = self.adapt(one_step_estimate(x_t, v, t), cond)
+        recon = masked_mse(x_pre, x1, mask)
+        y1 = self.inn(x1.reshape(x1.shape[0], -1), cond)  # (B, H*A)
+        full = (mask.flatten(1).min(dim=1).values > 0).to(y1.dtype)[:, None].expand_as(y1)  # chunks without padding
+        latent = masked_mse(y_sphere, y1, full)
+        loss = recon + latent + self.config.alpha * flow_loss
+        return {"loss": loss, "flow_loss": flow_loss.detach(), "recon_loss": recon.detach(), "latent_loss": latent.detach()}
+
+    def finish(self, x, ctx):
+        return self.adapt(x, ctx["adapter_cond"])[0]

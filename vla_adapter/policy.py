@@ -1,0 +1,178 @@
+"""VLAPolicy: processor + backbone + head + normalizer, with LeRobot's policy contract.
+
+    policy = VLAPolicy(PolicyConfig(head="flow_inn"), stats=stats)
+    loss = policy(batch)["loss"]                      # training
+    chunk = policy.predict_action_chunk(obs)          # (B, H, A) in robot units; backbone runs once
+    action = policy.select_action(obs)                # (B, A), from a queue refilled every n_action_steps
+    policy.save_pretrained(d); VLAPolicy.from_pretrained(d)
+
+A batch / observation uses the dataset's keys: ``observation.images.<camera>`` (uint8 (B, H, W, 3) or
+float (B, 3, H, W) in [0, 1]), ``observation.state`` (B, S), ``task`` (list of B strings), and for
+training ``action`` (B, H, A) with optional ``action_is_pad`` (B, H) bool (LeRobot's name).
+"""
+
+from __future__ import annotations
+
+import json
+from collections import deque
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_model, save_model
+from torch import nn
+
+from vla_adapter import __version__
+from vla_adapter.backbones import VLMBackbone, build_backbone
+from vla_adapter.config import PolicyConfig
+from vla_adapter.data.normalize import Normalizer
+from vla_adapter.heads import BackboneFeatures, make_head
+
+FORMAT_VERSION = 1  # bump when a saved checkpoint can no longer be read the same way
+CONFIG_FILE, WEIGHTS_FILE, STATS_FILE = "config.json", "model.safetensors", "normalization.json"
+
+
+class VLAPolicy(nn.Module):
+    def __init__(self, config: PolicyConfig, stats: dict | Normalizer | None = None, backbone: VLMBackbone | None = None):
+        """``stats``: normalization statistics (a Normalizer or its JSON dict); None = identity."""
+        super().__init__()
+        self.config = config
+        self.backbone = backbone if backbone is not None else build_backbone(config)
+        self.head = make_head(
+            config.head,
+            action_dim=config.action_dim,
+            horizon=config.horizon,
+            feature_dim=self.backbone.hidden_size,
+            state_dim=config.state_dim,
+            num_taps=len(config.layers),
+            **config.head_options,
+        )
+        if stats is None:
+            self.normalizer = Normalizer.identity([config.state_key, config.action_key])
+        elif isinstance(stats, Normalizer):
+            self.normalizer = stats
+        else:
+            self.normalizer = Normalizer(stats, config.normalization, config.raw_dims)
+        if config.finetune == "frozen":
+            self.backbone.requires_grad_(False)
+        self._queue: deque[torch.Tensor] = deque()
+
+    # ---------------------------------------------------------------- inputs
+    def _check_batch(self, batch: dict, *, training: bool) -> int:
+        cfg = self.config
+        needed = list(cfg.image_keys) + [cfg.task_key] + ([cfg.state_key] if cfg.state_dim else [])
+        needed += [cfg.action_key] if training else []
+        missing = [k for k in needed if k not in batch]
+        if missing:
+            raise ValueError(f"batch is missing {missing}; it has {sorted(batch)}")
+        tasks = batch[cfg.task_key]
+        if isinstance(tasks, str) or not all(isinstance(t, str) for t in tasks):
+            raise ValueError(f"batch[{cfg.task_key!r}] must be a list of instruction strings")
+        b = len(tasks)
+        for key in cfg.image_keys:
+            img = batch[key]
+            if img.dim() != 4 or img.shape[0] != b or 3 not in (img.shape[1], img.shape[-1]):
+                raise ValueError(f"{key} must be (B={b}, H, W, 3) uint8 or (B, 3, H, W) float, got {tuple(img.shape)}")
+        if cfg.state_dim:
+            _check_tensor(batch[cfg.state_key], (b, cfg.state_dim), cfg.state_key)
+        if training:
+            _check_tensor(batch[cfg.action_key], (b, cfg.horizon, cfg.action_dim), cfg.action_key)
+        return b
+
+    def encode(self, batch: dict) -> BackboneFeatures:
+        """Runs the processor and the backbone once: features of every tapped layer."""
+        cfg = self.config
+        b = len(batch[cfg.task_key])
+        images = [[batch[k][i] for k in cfg.image_keys] for i in range(b)]  # B lists of cameras
+        inputs = self.backbone.prepare(images, list(batch[cfg.task_key]))
+        inputs = {k: v.to(self.device) if torch.is_tensor(v) else v for k, v in inputs.items()}
+        with torch.set_grad_enabled(torch.is_grad_enabled() and cfg.finetune != "frozen"):
+            return self.backbone(inputs)
+
+    def _state(self, batch: dict) -> torch.Tensor | None:
+        cfg = self.config
+        if not cfg.state_dim:
+            return None
+        return self.normalizer.normalize(cfg.state_key, batch[cfg.state_key].to(self.device, torch.float32))
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.head.parameters()).device
+
+    # ---------------------------------------------------------------- training
+    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
+        self._check_batch(batch, training=True)
+        cfg = self.config
+        actions = self.normalizer.normalize(cfg.action_key, batch[cfg.action_key].to(self.device, torch.float32))
+        mask = None
+        if "action_is_pad" in batch:
+            mask = ~batch["action_is_pad"].to(self.device).bool()  # (B, H), True = real
+        features = self.encode(batch)
+        return self.head.compute_loss(features, actions, self._state(batch), mask)
+
+    # ---------------------------------------------------------------- inference
+    @torch.no_grad()
+    def predict_action_chunk(self, obs: dict, num_steps: int | None = None, noise: torch.Tensor | None = None):
+        """(B, H, A) in robot units. The backbone runs once, whatever ``num_steps`` is."""
+        self._check_batch(obs, training=False)
+        features = self.encode(obs)
+        chunk = self.head.sample_actions(features, self._state(obs), num_steps=num_steps, noise=noise)
+        return self.normalizer.unnormalize(self.config.action_key, chunk)
+
+    @torch.no_grad()
+    def select_action(self, obs: dict, num_steps: int | None = None) -> torch.Tensor:
+        """(B, A): the next action of the current chunk; a new chunk every ``n_action_steps`` calls."""
+        if not self._queue:
+            chunk = self.predict_action_chunk(obs, num_steps=num_steps)[:, : self.config.n_action_steps]
+            self._queue.extend(chunk.transpose(0, 1))  # n_action_steps tensors of (B, A)
+        return self._queue.popleft()
+
+    def reset(self) -> None:
+        """Call at the start of every episode."""
+        self._queue.clear()
+
+    # ---------------------------------------------------------------- files
+    def save_pretrained(self, directory: str | Path) -> Path:
+        """config.json + model.safetensors + normalization.json."""
+        d = Path(directory)
+        d.mkdir(parents=True, exist_ok=True)
+        meta = {
+            "format_version": FORMAT_VERSION,
+            "vla_adapter_version": __version__,
+            "policy": self.config.to_dict(),
+            "backbone": self.backbone.spec(),
+        }
+        (d / CONFIG_FILE).write_text(json.dumps(meta, indent=2))
+        save_model(self, str(d / WEIGHTS_FILE))
+        self.normalizer.save(d / STATS_FILE)
+        return d
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path, device: str | torch.device = "cpu") -> VLAPolicy:
+        d = Path(directory)
+        if not d.is_dir():
+            raise FileNotFoundError(f"checkpoint directory {str(d)!r} does not exist")
+        missing = [f for f in (CONFIG_FILE, WEIGHTS_FILE, STATS_FILE) if not (d / f).is_file()]
+        if missing:
+            raise FileNotFoundError(f"checkpoint {str(d)!r} is missing {missing}")
+        meta = json.loads((d / CONFIG_FILE).read_text())
+        version = meta.get("format_version")
+        if version != FORMAT_VERSION:
+            raise ValueError(
+                f"checkpoint {str(d)!r} has format_version {version!r} (written by vla_adapter "
+                f"{meta.get('vla_adapter_version', '?')}); this vla_adapter {__version__} reads version {FORMAT_VERSION}"
+            )
+        config = PolicyConfig.from_dict(meta["policy"])
+        backbone = build_backbone(config, spec=meta["backbone"])
+        policy = cls(config, stats=Normalizer.load(d / STATS_FILE), backbone=backbone)
+        load_model(policy, str(d / WEIGHTS_FILE), strict=True)
+        return policy.to(device)
+
+
+def _check_tensor(x, shape: tuple, name: str) -> None:
+    if not torch.is_tensor(x):
+        raise TypeError(f"{name} must be a tensor, got {type(x).__name__}")
+    if tuple(x.shape) != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {tuple(x.shape)}")
+    if not torch.isfinite(x).all():
+        bad = (~torch.isfinite(x)).nonzero()[0].tolist()
+        raise ValueError(f"{name} contains NaN or inf (first at index {bad})")
