@@ -31,12 +31,12 @@ test-fast: install
 	$(PY) -m pytest -q -m "not slow"
 
 lint: install
-	$(VENV)/bin/ruff check vla_adapter tests recipes eval
-	$(VENV)/bin/ruff format --check vla_adapter tests recipes eval
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 format: install
-	$(VENV)/bin/ruff format vla_adapter tests recipes eval
-	$(VENV)/bin/ruff check --fix vla_adapter tests recipes eval
+	$(VENV)/bin/ruff format .
+	$(VENV)/bin/ruff check --fix .
 
 clean:
 	rm -rf $(VENV) .cache build *.egg-info

@@ -192,7 +192,9 @@ def test_bad_input():
     with pytest.raises(ValueError, match="NaN"):
         h.compute_loss(f, torch.randn(B, H, A), torch.tensor([[float("inf"), 0.0]] * B))
     with pytest.raises(ValueError, match="features"):
-        h.compute_loss(BackboneFeatures(torch.randn(B, 2, L, D), torch.ones(B, L)), torch.randn(B, H, A), torch.randn(B, S))
+        h.compute_loss(
+            BackboneFeatures(torch.randn(B, 2, L, D), torch.ones(B, L)), torch.randn(B, H, A), torch.randn(B, S)
+        )
 
 
 # --------------------------------------------------------------------------- learning
@@ -236,6 +238,9 @@ def test_each_head_learns_a_conditional_problem(name):
     with torch.no_grad():
         pred = h.sample_actions(BackboneFeatures(emb, torch.ones(NUM_CLASSES, L, dtype=torch.bool)), states)
     err, var = (pred - targets).pow(2).mean().item(), targets.var().item()
-    print(f"{name}: loss {before:.3f} -> {after:.4f}; sampled MSE {err:.4f} at {DEFAULT_STEPS[name]} steps (var {var:.3f})")
+    print(
+        f"{name}: loss {before:.3f} -> {after:.4f}; sampled MSE {err:.4f} at {DEFAULT_STEPS[name]} steps "
+        f"(var {var:.3f})"
+    )
     assert after < before / 10, f"{name}: loss {before:.3f} -> {after:.4f}"
     assert err < 0.1 * var

@@ -32,7 +32,9 @@ CONFIG_FILE, WEIGHTS_FILE, STATS_FILE = "config.json", "model.safetensors", "nor
 
 
 class VLAPolicy(nn.Module):
-    def __init__(self, config: PolicyConfig, stats: dict | Normalizer | None = None, backbone: VLMBackbone | None = None):
+    def __init__(
+        self, config: PolicyConfig, stats: dict | Normalizer | None = None, backbone: VLMBackbone | None = None
+    ):
         """``stats``: normalization statistics (a Normalizer or its JSON dict); None = identity."""
         super().__init__()
         self.config = config
@@ -86,7 +88,9 @@ class VLAPolicy(nn.Module):
         inputs = self.backbone.prepare(images, list(batch[cfg.task_key]))
         inputs = {k: v.to(self.device) if torch.is_tensor(v) else v for k, v in inputs.items()}
         with torch.set_grad_enabled(torch.is_grad_enabled() and cfg.finetune != "frozen"):
-            return self.backbone(inputs)
+            features = self.backbone(inputs)
+        head_dtype = next(self.head.parameters()).dtype  # e.g. a bf16 backbone feeding an fp32 head
+        return BackboneFeatures(features.hidden.to(head_dtype), features.mask)
 
     def _state(self, batch: dict) -> torch.Tensor | None:
         cfg = self.config
@@ -139,7 +143,6 @@ class VLAPolicy(nn.Module):
             "format_version": FORMAT_VERSION,
             "vla_adapter_version": __version__,
             "policy": self.config.to_dict(),
-            "backbone": self.backbone.spec(),
         }
         (d / CONFIG_FILE).write_text(json.dumps(meta, indent=2))
         save_model(self, str(d / WEIGHTS_FILE))
@@ -159,11 +162,11 @@ class VLAPolicy(nn.Module):
         if version != FORMAT_VERSION:
             raise ValueError(
                 f"checkpoint {str(d)!r} has format_version {version!r} (written by vla_adapter "
-                f"{meta.get('vla_adapter_version', '?')}); this vla_adapter {__version__} reads version {FORMAT_VERSION}"
+                f"{meta.get('vla_adapter_version', '?')}); this vla_adapter {__version__} reads "
+                f"version {FORMAT_VERSION}"
             )
         config = PolicyConfig.from_dict(meta["policy"])
-        backbone = build_backbone(config, spec=meta["backbone"])
-        policy = cls(config, stats=Normalizer.load(d / STATS_FILE), backbone=backbone)
+        policy = cls(config, stats=Normalizer.load(d / STATS_FILE))
         load_model(policy, str(d / WEIGHTS_FILE), strict=True)
         return policy.to(device)
 

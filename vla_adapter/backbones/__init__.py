@@ -3,6 +3,7 @@
 transformers is imported lazily, inside the functions that need it.
 """
 
+from vla_adapter.backbones.build import TINY, build_backbone
 from vla_adapter.backbones.tiny import (
     ACCEPTED_OVERRIDES,
     build_tiny_qwen3_vl,
@@ -14,7 +15,9 @@ from vla_adapter.backbones.vlm import VLMBackbone, check_taps
 
 __all__ = [
     "ACCEPTED_OVERRIDES",
+    "TINY",
     "VLMBackbone",
+    "build_backbone",
     "build_tiny_qwen3_vl",
     "check_taps",
     "load_qwen3_tokenizer",

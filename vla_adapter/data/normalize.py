@@ -28,8 +28,10 @@ class Normalizer:
                 raise ValueError(f"normalization mode for {key!r} must be one of {NORM_MODES}, got {mode!r}")
             missing = [s for s in _NEEDS[mode] if s not in self.stats.get(key, {})]
             if missing:
-                raise ValueError(f"normalization of {key!r} with {mode!r} needs statistics {missing}; have "
-                                 f"{sorted(self.stats.get(key, {}))}")
+                raise ValueError(
+                    f"normalization of {key!r} with {mode!r} needs statistics {missing}; have "
+                    f"{sorted(self.stats.get(key, {}))}"
+                )
             for s in _NEEDS[mode]:
                 bad = [x for x in self.stats[key][s] if not math.isfinite(x)]
                 if bad:

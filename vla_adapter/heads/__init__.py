@@ -9,7 +9,19 @@ from vla_adapter.heads.inn import AdditiveCouplingINN
 from vla_adapter.heads.pi import PiHead, PiHeadConfig
 
 __all__ = [
-    "HEADS", "ActionHead", "AdditiveCouplingINN", "BackboneFeatures", "FlowHeadConfig", "FlowINNHead",
-    "FlowINNHeadConfig", "FlowMatchingHead", "GrootHead", "GrootHeadConfig", "HeadConfig", "PiHead",
-    "PiHeadConfig", "make_head", "register_head",
+    "HEADS",
+    "ActionHead",
+    "AdditiveCouplingINN",
+    "BackboneFeatures",
+    "FlowHeadConfig",
+    "FlowINNHead",
+    "FlowINNHeadConfig",
+    "FlowMatchingHead",
+    "GrootHead",
+    "GrootHeadConfig",
+    "HeadConfig",
+    "PiHead",
+    "PiHeadConfig",
+    "make_head",
+    "register_head",
 ]

@@ -171,5 +171,8 @@ def expand_action_mask(action_mask: torch.Tensor | None, actions: torch.Tensor) 
     if m.dim() == 2:
         m = m.unsqueeze(-1)
     if m.shape[:2] != actions.shape[:2] or m.shape[-1] not in (1, actions.shape[-1]):
-        raise ValueError(f"action_mask must be (B, H) or (B, H, A) for actions {tuple(actions.shape)}, got {tuple(action_mask.shape)}")
+        raise ValueError(
+            f"action_mask must be (B, H) or (B, H, A) for actions {tuple(actions.shape)}, "
+            f"got {tuple(action_mask.shape)}"
+        )
     return m.expand_as(actions).to(actions.dtype)

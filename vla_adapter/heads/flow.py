@@ -155,7 +155,11 @@ class FlowMatchingHead(ActionHead):
         x1 = actions * mask  # (B, H, A); padded entries -> 0 so their values never reach the network
         x0 = self.initial_noise(x1)
         t = sample_time(
-            cfg.time_schedule, x1.shape[0], alpha=cfg.time_beta_alpha, beta=cfg.time_beta_beta, s=cfg.time_s,
+            cfg.time_schedule,
+            x1.shape[0],
+            alpha=cfg.time_beta_alpha,
+            beta=cfg.time_beta_beta,
+            s=cfg.time_s,
             device=x1.device,
         ).to(x1.dtype)  # (B,)
         x_t = interpolate(x0, x1, t)

@@ -63,7 +63,9 @@ class FlowINNHeadConfig(FlowHeadConfig):
         allowed = {f.name for f in dataclasses.fields(net_config)} - _FLOW_FIELDS
         unknown = sorted(set(self.velocity) - allowed)
         if unknown:
-            raise ValueError(f"unknown velocity option(s) {unknown} for {self.velocity_net!r}; options: {sorted(allowed)}")
+            raise ValueError(
+                f"unknown velocity option(s) {unknown} for {self.velocity_net!r}; options: {sorted(allowed)}"
+            )
         shared = {f: getattr(self, f) for f in _FLOW_FIELDS}
         return net_config(**shared, **self.velocity)
 
@@ -80,7 +82,10 @@ class FlowINNHead(FlowMatchingHead):
         cond_dim = config.adapter_cond_dim if config.condition_adapter else 0
         self.adapter_cond = nn.Linear(config.feature_dim, cond_dim) if cond_dim else None
         self.inn = AdditiveCouplingINN(
-            dim, num_blocks=config.inn_blocks, hidden=config.inn_hidden, cond_dim=cond_dim,
+            dim,
+            num_blocks=config.inn_blocks,
+            hidden=config.inn_hidden,
+            cond_dim=cond_dim,
             partition=config.inn_partition,
         )
 
@@ -104,7 +109,12 @@ class FlowINNHead(FlowMatchingHead):
         full = (mask.flatten(1).min(dim=1).values > 0).to(y1.dtype)[:, None].expand_as(y1)  # chunks without padding
         latent = masked_mse(y_sphere, y1, full)
         loss = recon + latent + self.config.alpha * flow_loss
-        return {"loss": loss, "flow_loss": flow_loss.detach(), "recon_loss": recon.detach(), "latent_loss": latent.detach()}
+        return {
+            "loss": loss,
+            "flow_loss": flow_loss.detach(),
+            "recon_loss": recon.detach(),
+            "latent_loss": latent.detach(),
+        }
 
     def finish(self, x, ctx):
         return self.adapt(x, ctx["adapter_cond"])[0]

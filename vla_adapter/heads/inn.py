@@ -35,7 +35,9 @@ class AdditiveCouplingINN(nn.Module):
         if dim < 2:
             raise ValueError(f"AdditiveCouplingINN needs dim >= 2, got {dim}")
         if num_blocks < 1 or hidden < 1 or cond_dim < 0:
-            raise ValueError(f"bad AdditiveCouplingINN sizes: num_blocks={num_blocks}, hidden={hidden}, cond_dim={cond_dim}")
+            raise ValueError(
+                f"bad AdditiveCouplingINN sizes: num_blocks={num_blocks}, hidden={hidden}, cond_dim={cond_dim}"
+            )
         if partition not in PARTITIONS:
             raise ValueError(f"partition must be one of {PARTITIONS}, got {partition!r}")
         self.dim, self.cond_dim = dim, cond_dim
@@ -50,11 +52,13 @@ class AdditiveCouplingINN(nn.Module):
                     perm = torch.randperm(dim, generator=gen)
                 a, b = perm[: dim // 2].sort().values, perm[dim // 2 :].sort().values
                 keep, shift = (a, b) if i % 2 == 0 else (b, a)
-            self.register_buffer(f"keep_{i}", keep, persistent=True)
-            self.register_buffer(f"shift_{i}", shift, persistent=True)
+            self.register_buffer(f"keep_{i}", keep.clone(), persistent=True)  # own storage (safetensors)
+            self.register_buffer(f"shift_{i}", shift.clone(), persistent=True)
             net = nn.Sequential(
-                nn.Linear(len(keep) + cond_dim, hidden), nn.SiLU(),
-                nn.Linear(hidden, hidden), nn.SiLU(),
+                nn.Linear(len(keep) + cond_dim, hidden),
+                nn.SiLU(),
+                nn.Linear(hidden, hidden),
+                nn.SiLU(),
                 nn.Linear(hidden, len(shift)),
             )
             nn.init.zeros_(net[-1].weight)
@@ -69,7 +73,10 @@ class AdditiveCouplingINN(nn.Module):
         inp = x[:, keep]  # (B, |keep|)
         if self.cond_dim:
             if cond is None or cond.shape != (x.shape[0], self.cond_dim):
-                raise ValueError(f"this INN needs cond of shape (B, {self.cond_dim}), got {None if cond is None else tuple(cond.shape)}")
+                raise ValueError(
+                    f"this INN needs cond of shape (B, {self.cond_dim}), "
+                    f"got {None if cond is None else tuple(cond.shape)}"
+                )
             inp = torch.cat([inp, cond], dim=-1)
         return self.nets[i](inp)  # (B, |shift|)
 

@@ -36,7 +36,9 @@ class PiHeadConfig(FlowHeadConfig):
         check_positive(self, "width", "num_layers", "num_heads", "mlp_ratio", "time_min_period", "time_max_period")
         check_choice(self, "time_conditioning", ("mlp", "adanorm"))
         if self.width % self.num_heads or self.width % 2:
-            raise ValueError(f"PiHeadConfig.width {self.width} must be even and divisible by num_heads {self.num_heads}")
+            raise ValueError(
+                f"PiHeadConfig.width {self.width} must be even and divisible by num_heads {self.num_heads}"
+            )
 
 
 class PiExpert(VelocityNet):
@@ -46,7 +48,9 @@ class PiExpert(VelocityNet):
         w = cfg.width
         adanorm = cfg.time_conditioning == "adanorm"
         self.layers = nn.ModuleList(
-            Block(w, cfg.num_heads, cfg.mlp_ratio, self_attn=True, ctx_dim=cfg.feature_dim, cond_dim=w if adanorm else 0)
+            Block(
+                w, cfg.num_heads, cfg.mlp_ratio, self_attn=True, ctx_dim=cfg.feature_dim, cond_dim=w if adanorm else 0
+            )
             for _ in range(cfg.num_layers)
         )
         self.taps = [tap_of_layer(i, cfg.num_layers, cfg.num_taps) for i in range(cfg.num_layers)]
@@ -67,7 +71,7 @@ class PiExpert(VelocityNet):
         self.register_buffer("suffix_mask", mask[None], persistent=False)  # (1, N, N)
 
     def encode(self, features, state):
-        prefix = [layer.context_kv(features.hidden[:, tap]) for layer, tap in zip(self.layers, self.taps)]
+        prefix = [layer.context_kv(features.hidden[:, tap]) for layer, tap in zip(self.layers, self.taps, strict=True)]
         state_tok = self.state_in(state)[:, None] if self.state_in is not None else None  # (B, 1, W)
         return {"prefix_kv": prefix, "prefix_mask": features.mask, "state_tok": state_tok}
 
@@ -82,7 +86,7 @@ class PiExpert(VelocityNet):
             cond = self.time_mlp(temb)  # (B, W)
         if ctx["state_tok"] is not None:
             tokens = torch.cat([ctx["state_tok"], tokens], dim=1)  # (B, 1 + H, W)
-        for layer, kv in zip(self.layers, ctx["prefix_kv"]):
+        for layer, kv in zip(self.layers, ctx["prefix_kv"], strict=True):
             tokens = layer(tokens, cond=cond, ctx_kv=kv, ctx_mask=ctx["prefix_mask"], self_mask=self.suffix_mask)
         return self.action_out(self.norm_out(tokens[:, -cfg.horizon :]))  # (B, H, A)
 

@@ -1,0 +1,200 @@
+"""VLAPolicy end to end on the tiny Qwen3-VL: two cameras, an instruction, a state; save/load; bad input."""
+
+import json
+
+import pytest
+import torch
+
+from vla_adapter import PolicyConfig, VLAPolicy
+from vla_adapter.data.normalize import Normalizer
+from vla_adapter.heads import HEADS
+
+B, H, A, S = 2, 4, 7, 8
+SMALL = {
+    "pi": {"width": 32, "num_layers": 3},
+    "groot": {"width": 32, "num_blocks": 2, "num_context_layers": 1, "num_future_tokens": 2},
+    "flow_inn": {"velocity": {"width": 32, "num_blocks": 2, "num_context_layers": 1}, "inn_hidden": 32},
+}
+
+
+def stats():
+    g = torch.Generator().manual_seed(0)
+    return {
+        "observation.state": {
+            "mean": torch.randn(S, generator=g).tolist(),
+            "std": (torch.rand(S, generator=g) + 0.5).tolist(),
+        },
+        "action": {"mean": torch.randn(A, generator=g).tolist(), "std": (torch.rand(A, generator=g) + 0.5).tolist()},
+    }
+
+
+def make_policy(head="flow_inn", **kw):
+    cfg = PolicyConfig(head=head, head_options=SMALL[head], horizon=H, n_action_steps=3, image_size=64, **kw)
+    return VLAPolicy(cfg, stats=stats())
+
+
+def make_batch(b=B, with_action=True):
+    g = torch.Generator().manual_seed(1)
+    batch = {
+        "observation.images.image": torch.randint(0, 256, (b, 64, 64, 3), dtype=torch.uint8, generator=g),
+        "observation.images.wrist_image": torch.rand(b, 3, 48, 64, generator=g),  # float CHW, another size
+        "observation.state": torch.randn(b, S, generator=g),
+        "task": ["put the bowl on the plate", "pick up the alphabet soup and place it in the basket"][:b],
+    }
+    if with_action:
+        batch["action"] = torch.randn(b, H, A, generator=g)
+        batch["action_is_pad"] = torch.tensor([[False] * H, [False] * (H - 1) + [True]])[:b]
+    return batch
+
+
+@pytest.fixture(scope="module")
+def policy():
+    torch.manual_seed(0)
+    return make_policy()
+
+
+def count_backbone_calls(policy):
+    calls = {"n": 0}
+
+    def hook(*_):
+        calls["n"] += 1
+
+    return calls, policy.backbone.model.register_forward_hook(hook)
+
+
+def test_forward_trains_backbone_and_head(policy):
+    policy.train()
+    out = policy(make_batch())
+    assert torch.isfinite(out["loss"]) and out["loss"].dim() == 0
+    policy.zero_grad()
+    out["loss"].backward()
+    assert policy.head.net.action_w1.weight.grad.abs().sum() > 0
+    q = policy.backbone.model.model.language_model.layers[0].self_attn.q_proj.weight
+    assert q.grad is not None and q.grad.abs().sum() > 0
+
+
+def test_predict_chunk_runs_backbone_once_and_unnormalizes(policy):
+    policy.eval()
+    obs = make_batch(with_action=False)
+    noise = torch.randn(B, H, A)
+    calls, handle = count_backbone_calls(policy)
+    chunk = policy.predict_action_chunk(obs, num_steps=10, noise=noise)
+    handle.remove()
+    assert chunk.shape == (B, H, A) and calls["n"] == 1
+    # by hand: features -> head (normalized space) -> unnormalize with the action statistics
+    with torch.no_grad():
+        features = policy.encode(obs)
+        state = (obs["observation.state"] - torch.tensor(stats()["observation.state"]["mean"])) / (
+            torch.tensor(stats()["observation.state"]["std"]) + 1e-6
+        )
+        raw = policy.head.sample_actions(features, state, num_steps=10, noise=noise)
+    st = stats()["action"]
+    assert torch.allclose(chunk, raw * (torch.tensor(st["std"]) + 1e-6) + torch.tensor(st["mean"]), atol=1e-5)
+
+
+def test_select_action_queue(policy):
+    policy.eval()
+    policy.reset()
+    obs = make_batch(with_action=False)
+    calls, handle = count_backbone_calls(policy)
+    actions = [policy.select_action(obs) for _ in range(4)]  # n_action_steps = 3
+    assert calls["n"] == 2 and all(a.shape == (B, A) for a in actions)
+    policy.reset()
+    policy.select_action(obs)
+    handle.remove()
+    assert calls["n"] == 3  # reset empties the queue
+
+
+@pytest.mark.parametrize("name", sorted(HEADS))
+def test_save_load_round_trip(name, tmp_path):
+    torch.manual_seed(0)
+    policy = make_policy(name).eval()
+    policy.save_pretrained(tmp_path)
+    assert {p.name for p in tmp_path.iterdir()} == {"config.json", "model.safetensors", "normalization.json"}
+    loaded = VLAPolicy.from_pretrained(tmp_path).eval()
+    ref, got = policy.state_dict(), loaded.state_dict()
+    assert ref.keys() == got.keys()
+    assert all(torch.equal(ref[k], got[k]) for k in ref)
+    obs, noise = make_batch(with_action=False), torch.randn(B, H, A)
+    assert torch.equal(policy.predict_action_chunk(obs, noise=noise), loaded.predict_action_chunk(obs, noise=noise))
+    assert loaded.normalizer.to_dict() == policy.normalizer.to_dict()
+
+
+def test_frozen_backbone_gets_no_gradient():
+    torch.manual_seed(0)
+    policy = make_policy("pi", finetune="frozen")
+    out = policy(make_batch())
+    out["loss"].backward()
+    assert all(p.grad is None for p in policy.backbone.parameters())
+    assert all(p.grad is not None for p in policy.head.parameters())
+
+
+def test_bad_batches(policy):
+    batch = make_batch()
+    del batch["observation.images.wrist_image"]
+    with pytest.raises(ValueError, match=r"missing \['observation.images.wrist_image'\]; it has"):
+        policy(batch)
+    batch = make_batch()
+    batch["action"] = torch.randn(B, H, A + 1)
+    with pytest.raises(ValueError, match=r"action must have shape \(2, 4, 7\), got \(2, 4, 8\)"):
+        policy(batch)
+    batch = make_batch()
+    batch["observation.state"] = torch.randn(B, S - 1)
+    with pytest.raises(ValueError, match=r"observation.state must have shape \(2, 8\)"):
+        policy(batch)
+    batch = make_batch()
+    batch["action"][1, 2, 3] = float("nan")
+    with pytest.raises(ValueError, match=r"action contains NaN or inf \(first at index \[1, 2, 3\]\)"):
+        policy(batch)
+    batch = make_batch(with_action=False)
+    batch["observation.state"][0, 0] = float("inf")
+    with pytest.raises(ValueError, match="observation.state contains NaN or inf"):
+        policy.predict_action_chunk(batch)
+    batch = make_batch(with_action=False)
+    del batch["observation.state"]
+    with pytest.raises(ValueError, match=r"missing \['observation.state'\]"):
+        policy.predict_action_chunk(batch)
+
+
+def test_bad_configs_and_checkpoints(policy, tmp_path):
+    with pytest.raises(ValueError, match="unknown head 'diffusion'.*known heads: flow_inn, groot, pi"):
+        VLAPolicy(PolicyConfig(head="diffusion"))
+    with pytest.raises(ValueError, match="n_action_steps"):
+        PolicyConfig(horizon=4, n_action_steps=5)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        VLAPolicy.from_pretrained(tmp_path / "nowhere")
+    policy.save_pretrained(tmp_path / "ckpt")
+    (tmp_path / "ckpt" / "normalization.json").unlink()
+    with pytest.raises(FileNotFoundError, match=r"missing \['normalization.json'\]"):
+        VLAPolicy.from_pretrained(tmp_path / "ckpt")
+    policy.save_pretrained(tmp_path / "old")
+    meta = json.loads((tmp_path / "old" / "config.json").read_text())
+    meta["format_version"] = 99
+    (tmp_path / "old" / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="format_version 99"):
+        VLAPolicy.from_pretrained(tmp_path / "old")
+
+
+def test_normalizer_modes_round_trip():
+    x = torch.randn(5, 3) * 4 + 2
+    st = {
+        "k": {
+            "mean": [1.0, 2, 3],
+            "std": [2.0, 2, 2],
+            "min": [-5.0, -5, -5],
+            "max": [9.0, 9, 9],
+            "q01": [-4.0, -4, -4],
+            "q99": [8.0, 8, 8],
+        }
+    }
+    for mode in ("mean_std", "min_max", "quantile", "identity"):
+        n = Normalizer(st, {"k": mode}, {"k": [2]})
+        y = n.normalize("k", x)
+        assert torch.equal(y[:, 2], x[:, 2])  # raw dim untouched
+        assert torch.allclose(n.unnormalize("k", y), x, atol=1e-5)
+    n = Normalizer(st, {"k": "min_max"})
+    assert torch.allclose(n.normalize("k", torch.tensor([[-5.0, 9.0, 2.0]])), torch.tensor([[-1.0, 1.0, 0.0]]))
+    with pytest.raises(ValueError, match=r"needs statistics \['q01', 'q99'\]"):
+        Normalizer({"k": {"mean": [0.0]}}, {"k": "quantile"})
+    with pytest.raises(ValueError, match="3 dims but the data has 2"):
+        Normalizer(st, {"k": "mean_std"}).normalize("k", torch.zeros(1, 2))
