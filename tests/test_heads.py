@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from vla_adapter.heads import HEADS, BackboneFeatures, make_head
-from vla_adapter.heads.flow import euler_integrate, one_step_estimate
+from vla_adapter.heads.flow import one_step_estimate
 
 B, K, L, D, H, A, S = 4, 3, 6, 32, 4, 3, 2
 SMALL = {
@@ -126,9 +126,7 @@ def test_flow_inn_multistep_is_euler_then_adapter():
     n = 4
     got = h.sample_actions(f, state, num_steps=n, noise=noise)
     ctx = h.encode(f, state)
-    x = euler_integrate(lambda x, t: h.velocity(x, t, ctx), noise, n - 1)  # to t = (n-1)/n in n-1 steps of 1/n?
-    # euler_integrate(n - 1) uses steps of 1/(n-1); redo it with steps of 1/n explicitly:
-    x = noise
+    x = noise  # Euler to t = (n-1)/n in n-1 steps of 1/n, then the one-step estimate and the adapter
     for i in range(n - 1):
         t = torch.full((B,), i / n)
         x = x + h.velocity(x, t, ctx) / n

@@ -31,10 +31,6 @@ class BackboneFeatures:
         if self.mask.dtype != torch.bool:
             self.mask = self.mask.bool()
 
-    @property
-    def num_taps(self) -> int:
-        return self.hidden.shape[1]
-
     def pooled(self, tap: int = -1) -> torch.Tensor:
         """Masked mean over real positions of one tap: (B, D)."""
         h = self.hidden[:, tap]  # (B, L, D)
@@ -57,9 +53,6 @@ class HeadConfig:
             check_positive(self, name)
         if self.state_dim < 0:
             raise ValueError(f"{type(self).__name__}.state_dim must be >= 0, got {self.state_dim}")
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
 
 
 def check_positive(cfg, *names: str) -> None:
@@ -84,10 +77,6 @@ class ActionHead(nn.Module):
     def __init__(self, config: HeadConfig):
         super().__init__()
         self.config = config
-
-    @property
-    def default_num_steps(self) -> int:
-        return self.config.num_steps
 
     def compute_loss(
         self,
