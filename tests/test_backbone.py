@@ -169,3 +169,27 @@ def test_from_pretrained_local_folder_and_missing_hub_id(tiny, tmp_path):
     assert original.keys() == reloaded.keys() and all(torch.equal(original[k], reloaded[k]) for k in original)
     with pytest.raises(OSError, match="cannot reach hub id 'no-such-org/no-such-model' offline"):
         VLMBackbone.from_pretrained("no-such-org/no-such-model", local_files_only=True)
+
+
+class LogitsOnly(torch.nn.Module):
+    """A VLM whose forward drops hidden_states (as a model that ignores output_hidden_states would)."""
+
+    def __init__(self, model):
+        super().__init__()
+        self.inner, self.config = model, model.config
+
+    def forward(self, **kwargs):
+        return {"logits": self.inner(**kwargs).logits}
+
+
+def test_model_without_hidden_states_and_remote_code_errors(tiny, tmp_path):
+    model, processor = tiny
+    backbone = VLMBackbone(LogitsOnly(model), processor, layers=(-1,))
+    with pytest.raises(RuntimeError, match="LogitsOnly returned no hidden_states with output_hidden_states=True"):
+        backbone.encode(camera_batch()[:1], [SHORT])
+    (tmp_path / "config.json").write_text(
+        '{"model_type": "tiny_custom_vlm", "auto_map": {"AutoConfig": "configuration_tiny.TinyConfig", '
+        '"AutoModelForImageTextToText": "modeling_tiny.TinyModel"}}'
+    )
+    with pytest.raises(ValueError, match="ships its own model code; read it, then pass trust_remote_code=True"):
+        VLMBackbone.from_pretrained(str(tmp_path))

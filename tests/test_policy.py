@@ -71,6 +71,9 @@ def test_forward_trains_backbone_and_head(policy):
     assert policy.head.net.action_w1.weight.grad.abs().sum() > 0
     q = policy.backbone.model.model.language_model.layers[0].self_attn.q_proj.weight
     assert q.grad is not None and q.grad.abs().sum() > 0
+    groups = policy.get_optim_params()
+    assert [(g["name"], g["lr"]) for g in groups] == [("backbone", 1e-5), ("head", 1e-4)]
+    assert sum(len(g["params"]) for g in groups) == len(list(policy.parameters()))
 
 
 def test_predict_chunk_runs_backbone_once_and_unnormalizes(policy):
@@ -127,6 +130,7 @@ def test_frozen_backbone_gets_no_gradient():
     out["loss"].backward()
     assert all(p.grad is None for p in policy.backbone.parameters())
     assert all(p.grad is not None for p in policy.head.parameters())
+    assert [(g["name"], g["lr"]) for g in policy.get_optim_params()] == [("head", 1e-4)]  # nothing to train
 
 
 def test_bad_batches(policy):

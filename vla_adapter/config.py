@@ -7,7 +7,8 @@ from dataclasses import dataclass, field
 
 from vla_adapter.data.normalize import NORM_MODES
 
-FINETUNE_MODES = ("full", "frozen")
+FINETUNE_MODES = ("full", "frozen", "lora")
+DTYPES = ("auto", "float32", "bfloat16", "float16")
 
 
 @dataclass
@@ -18,8 +19,10 @@ class PolicyConfig:
     state_dim: int = 8  # S: LIBERO's eef position (3), axis-angle (3), gripper joints (2); 0 = no state
     horizon: int = 8  # H: actions predicted per chunk
     n_action_steps: int = 8  # actions executed from each chunk before predicting again (<= horizon)
-    backbone: str = "tiny-qwen3-vl"  # 'tiny-qwen3-vl' (random init, offline) or a hub id / local folder
-    backbone_options: dict = field(default_factory=dict)  # overrides for the tiny builder (e.g. num_hidden_layers)
+    backbone: str = "tiny-qwen3-vl"  # a tiny random-init name (see backbones.TINY_BUILDERS) or a hub id / local folder
+    backbone_options: dict = field(
+        default_factory=dict
+    )  # tiny builder overrides (e.g. num_hidden_layers) or from_pretrained kwargs (e.g. trust_remote_code)
     layers: list[int] = field(default_factory=lambda: [-3, -2, -1])  # tapped backbone layers, negative from the end
     image_keys: list[str] = field(
         default_factory=lambda: ["observation.images.image", "observation.images.wrist_image"]
@@ -28,7 +31,16 @@ class PolicyConfig:
     state_key: str = "observation.state"  # batch / observation key of the robot state
     action_key: str = "action"  # batch key of the action chunk (B, H, A)
     task_key: str = "task"  # batch / observation key of the instructions (list of B strings)
-    finetune: str = "full"  # 'full' (train backbone and head) | 'frozen' (backbone without grad)
+    finetune: str = "full"  # 'full' (train backbone and head) | 'frozen' (backbone without grad) | 'lora'
+    lora_targets: list[str] = field(default_factory=list)  # LoRA module-name suffixes; [] = the family's defaults
+    lora_rank: int = 8  # LoRA rank r
+    lora_alpha: float = 16.0  # LoRA scale numerator (update scaled by alpha / r)
+    lora_vision: bool = False  # also adapt the vision tower's matching modules
+    head_lr: float = 1e-4  # learning rate of the head's parameter group (get_optim_params)
+    backbone_lr: float = 1e-5  # learning rate of the backbone's trainable parameters (full weights or adapters)
+    gradient_checkpointing: bool = False  # recompute backbone activations in backward (train mode, lora / full)
+    dtype: str = "auto"  # backbone weights: 'auto' = bfloat16 on a CUDA device that supports it, else float32
+    attn_implementation: str | None = None  # e.g. 'sdpa' | 'eager' | 'flash_attention_2'; None = transformers' default
     normalization: dict = field(
         default_factory=lambda: {"observation.state": "mean_std", "action": "mean_std"}
     )  # mode per key: 'mean_std' | 'min_max' | 'quantile' | 'identity'
@@ -45,6 +57,16 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.n_action_steps ({self.n_action_steps}) must be <= horizon ({self.horizon})")
         if self.finetune not in FINETUNE_MODES:
             raise ValueError(f"PolicyConfig.finetune must be one of {FINETUNE_MODES}, got {self.finetune!r}")
+        if self.dtype not in DTYPES:
+            raise ValueError(f"PolicyConfig.dtype must be one of {DTYPES}, got {self.dtype!r}")
+        for name in ("lora_rank", "lora_alpha", "head_lr", "backbone_lr"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"PolicyConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.gradient_checkpointing and self.finetune == "frozen":
+            raise ValueError("PolicyConfig.gradient_checkpointing needs finetune 'lora' or 'full', got 'frozen'")
+        self.lora_targets = list(self.lora_targets)
+        if self.finetune != "lora" and (self.lora_targets or self.lora_vision):
+            raise ValueError(f"PolicyConfig.lora_targets / lora_vision need finetune='lora', got {self.finetune!r}")
         if not self.image_keys:
             raise ValueError("PolicyConfig.image_keys must name at least one camera")
         if not self.layers:
@@ -54,6 +76,15 @@ class PolicyConfig:
         for key, mode in self.normalization.items():
             if mode not in NORM_MODES:
                 raise ValueError(f"PolicyConfig.normalization[{key!r}] must be one of {NORM_MODES}, got {mode!r}")
+
+    def torch_dtype(self):
+        """The backbone's torch dtype, with 'auto' resolved on this machine."""
+        import torch
+
+        if self.dtype == "auto":
+            cuda_bf16 = torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+            return torch.bfloat16 if cuda_bf16 else torch.float32
+        return getattr(torch, self.dtype)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -5,6 +5,11 @@
     chunk = policy.predict_action_chunk(obs)          # (B, H, A) in robot units; backbone runs once
     action = policy.select_action(obs)                # (B, A), from a queue refilled every n_action_steps
     policy.save_pretrained(d); VLAPolicy.from_pretrained(d)
+    optimizer = torch.optim.AdamW(policy.get_optim_params())   # backbone_lr and head_lr groups
+
+``config.finetune``: 'full' trains everything and saves everything; 'frozen' runs the backbone without grad;
+'lora' wraps the backbone in peft adapters (base weights frozen) and saves only the adapters + the head, which
+reload on top of the same base (the same tiny seed, or the same hub checkpoint).
 
 A batch / observation uses the dataset's keys: ``observation.images.<camera>`` (uint8 (B, H, W, 3) or
 float (B, 3, H, W) in [0, 1]), ``observation.state`` (B, S), ``task`` (list of B strings), and for
@@ -18,11 +23,12 @@ from collections import deque
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_model, save_model
+from safetensors.torch import load_file, load_model, save_file, save_model
 from torch import nn
 
 from vla_adapter import __version__
 from vla_adapter.backbones import VLMBackbone, build_backbone
+from vla_adapter.backbones.lora import apply_lora
 from vla_adapter.config import PolicyConfig
 from vla_adapter.data.normalize import Normalizer
 from vla_adapter.heads import BackboneFeatures, make_head
@@ -39,6 +45,8 @@ class VLAPolicy(nn.Module):
         super().__init__()
         self.config = config
         self.backbone = backbone if backbone is not None else build_backbone(config)
+        if self.backbone.layers != tuple(config.layers):
+            raise ValueError(f"backbone taps {self.backbone.layers} differ from PolicyConfig.layers {config.layers}")
         self.head = make_head(
             config.head,
             action_dim=config.action_dim,
@@ -56,7 +64,32 @@ class VLAPolicy(nn.Module):
             self.normalizer = Normalizer(stats, config.normalization, config.raw_dims)
         if config.finetune == "frozen":
             self.backbone.requires_grad_(False)
+        elif config.finetune == "lora":
+            apply_lora(self.backbone, config.lora_targets, config.lora_rank, config.lora_alpha, config.lora_vision)
+        if config.gradient_checkpointing:
+            base = self.backbone.base_model
+            if not getattr(base, "supports_gradient_checkpointing", False):
+                raise ValueError(f"{type(base).__name__} does not support gradient checkpointing")
+            # non-reentrant: works when the inputs need no grad (LoRA on a frozen embedding)
+            base.activation_checkpointing_enable(activation_checkpointing_kwargs={"use_reentrant": False})
         self._queue: deque[torch.Tensor] = deque()
+
+    def get_optim_params(self) -> list[dict]:
+        """Parameter groups for a torch optimizer: the backbone's trainable parameters at ``backbone_lr``
+        (none when frozen; only the adapters with LoRA) and the head's at ``head_lr``."""
+        backbone = [p for p in self.backbone.parameters() if p.requires_grad]
+        groups = [{"name": "head", "params": list(self.head.parameters()), "lr": self.config.head_lr}]
+        if backbone:
+            groups.insert(0, {"name": "backbone", "params": backbone, "lr": self.config.backbone_lr})
+        return groups
+
+    def _saved_state(self) -> dict[str, torch.Tensor]:
+        """What a checkpoint holds with LoRA: the adapters and every non-backbone parameter (the head)."""
+        return {
+            k: v.detach().contiguous()
+            for k, v in self.state_dict().items()
+            if not k.startswith("backbone.") or ".lora_" in k
+        }
 
     # ---------------------------------------------------------------- inputs
     def _check_batch(self, batch: dict, *, training: bool) -> int:
@@ -103,7 +136,7 @@ class VLAPolicy(nn.Module):
         return next(self.head.parameters()).device
 
     # ---------------------------------------------------------------- training
-    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
+    def forward(self, batch: dict, noise=None, time=None) -> dict[str, torch.Tensor]:
         self._check_batch(batch, training=True)
         cfg = self.config
         actions = self.normalizer.normalize(cfg.action_key, batch[cfg.action_key].to(self.device, torch.float32))
@@ -111,7 +144,8 @@ class VLAPolicy(nn.Module):
         if "action_is_pad" in batch:
             mask = ~batch["action_is_pad"].to(self.device).bool()  # (B, H), True = real
         features = self.encode(batch)
-        return self.head.compute_loss(features, actions, self._state(batch), mask)
+        # noise (B, H, A) / time (B,): optional training draws (the trainer seeds them per sample)
+        return self.head.compute_loss(features, actions, self._state(batch), mask, noise=noise, time=time)
 
     # ---------------------------------------------------------------- inference
     @torch.no_grad()
@@ -136,7 +170,7 @@ class VLAPolicy(nn.Module):
 
     # ---------------------------------------------------------------- files
     def save_pretrained(self, directory: str | Path) -> Path:
-        """config.json + model.safetensors + normalization.json."""
+        """config.json + model.safetensors + normalization.json (with LoRA, the weights are adapters + head)."""
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
         meta = {
@@ -145,7 +179,10 @@ class VLAPolicy(nn.Module):
             "policy": self.config.to_dict(),
         }
         (d / CONFIG_FILE).write_text(json.dumps(meta, indent=2))
-        save_model(self, str(d / WEIGHTS_FILE))
+        if self.config.finetune == "lora":
+            save_file(self._saved_state(), str(d / WEIGHTS_FILE))
+        else:
+            save_model(self, str(d / WEIGHTS_FILE))
         self.normalizer.save(d / STATS_FILE)
         return d
 
@@ -167,7 +204,15 @@ class VLAPolicy(nn.Module):
             )
         config = PolicyConfig.from_dict(meta["policy"])
         policy = cls(config, stats=Normalizer.load(d / STATS_FILE))
-        load_model(policy, str(d / WEIGHTS_FILE), strict=True)
+        if config.finetune == "lora":  # adapters + head on top of the rebuilt base
+            saved = load_file(str(d / WEIGHTS_FILE))
+            expected = policy._saved_state().keys()
+            if saved.keys() != expected:
+                diff = sorted(set(saved) ^ set(expected))[:3]
+                raise ValueError(f"LoRA checkpoint {str(d)!r} does not match the rebuilt policy (e.g. {diff})")
+            policy.load_state_dict(saved, strict=False)
+        else:
+            load_model(policy, str(d / WEIGHTS_FILE), strict=True)
         return policy.to(device)
 
 

@@ -10,7 +10,9 @@ tokenize exactly as they would for a hub checkpoint. Nothing is downloaded.
 
 from __future__ import annotations
 
+import copy
 import difflib
+import functools
 import importlib.util
 import os
 
@@ -124,8 +126,8 @@ def qwen3_tokenizer_dir() -> str:
     return folder
 
 
-def load_qwen3_tokenizer():
-    """The real Qwen3 tokenizer, offline, checked against the special-token ids Qwen3-VL's config uses."""
+@functools.cache
+def _pristine_qwen3_tokenizer():
     from transformers import AutoTokenizer
 
     tokenizer = AutoTokenizer.from_pretrained(qwen3_tokenizer_dir(), local_files_only=True)
@@ -135,22 +137,28 @@ def load_qwen3_tokenizer():
     return tokenizer
 
 
-def _image_only_processor_class():
-    from transformers import Qwen3VLProcessor
+def load_qwen3_tokenizer():
+    """The real Qwen3 tokenizer, offline, checked against the special-token ids Qwen3-VL's config uses.
 
-    class ImageOnlyQwen3VLProcessor(Qwen3VLProcessor):
-        """Qwen3VLProcessor without a video processor (the stock one needs torchvision, which we cannot use).
+    Parsed once per process; each call returns a fresh copy, so a caller may add tokens to it.
+    """
+    return copy.deepcopy(_pristine_qwen3_tokenizer())
 
-        ``ProcessorMixin`` reads its sub-processors from this ``__init__``'s signature, so leaving
-        ``video_processor`` out of it is what makes the processor accept its absence.
-        """
 
-        def __init__(self, image_processor=None, tokenizer=None, chat_template=None, **kwargs):
-            if kwargs.pop("video_processor", None) is not None:
-                raise TypeError("ImageOnlyQwen3VLProcessor takes no video processor; use Qwen3VLProcessor for videos")
-            super().__init__(image_processor, tokenizer, None, chat_template=chat_template, **kwargs)
+def image_only_processor_class(base):
+    """``base`` (Qwen3VLProcessor, Qwen2_5_VLProcessor, ...) without a video processor (the stock one needs
+    torchvision, which we cannot use).
 
-    return ImageOnlyQwen3VLProcessor
+    ``ProcessorMixin`` reads its sub-processors from this ``__init__``'s signature, so leaving
+    ``video_processor`` out of it is what makes the processor accept its absence.
+    """
+
+    def __init__(self, image_processor=None, tokenizer=None, chat_template=None, **kwargs):
+        if kwargs.pop("video_processor", None) is not None:
+            raise TypeError(f"ImageOnly{base.__name__} takes no video processor; use {base.__name__} for videos")
+        base.__init__(self, image_processor, tokenizer, None, chat_template=chat_template, **kwargs)
+
+    return type(f"ImageOnly{base.__name__}", (base,), {"__init__": __init__, "__doc__": base.__doc__})
 
 
 def tiny_qwen3_vl_processor(
@@ -178,24 +186,28 @@ def tiny_qwen3_vl_processor(
         image_mean=[0.5, 0.5, 0.5],  # Qwen3-VL's normalization
         image_std=[0.5, 0.5, 0.5],
     )
-    return _image_only_processor_class()(
+    from transformers import Qwen3VLProcessor
+
+    return image_only_processor_class(Qwen3VLProcessor)(
         image_processor=image_processor, tokenizer=load_qwen3_tokenizer(), chat_template=CHAT_TEMPLATE
     )
 
 
-def build_tiny_qwen3_vl(seed: int = 0, image_size: int = 128, **overrides):
+def build_tiny_qwen3_vl(seed: int = 0, image_size: int = 128, attn_implementation: str | None = None, **overrides):
     """(model, processor): a random-init ``Qwen3VLForConditionalGeneration`` (eval mode) and its processor.
 
     ``seed`` fixes the weights (the same seed gives identical weights; the caller's global RNG is left
     untouched). ``image_size``: see :func:`tiny_qwen3_vl_processor`. ``overrides``: see
-    :func:`tiny_qwen3_vl_config` (``ACCEPTED_OVERRIDES``).
+    :func:`tiny_qwen3_vl_config` (``ACCEPTED_OVERRIDES``). ``attn_implementation``: 'sdpa', 'eager', ...
+    (None = transformers' default).
     """
     from transformers import AutoModelForImageTextToText
 
     config = tiny_qwen3_vl_config(**overrides)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        model = AutoModelForImageTextToText.from_config(config)
+        kwargs = {"attn_implementation": attn_implementation} if attn_implementation else {}
+        model = AutoModelForImageTextToText.from_config(config, **kwargs)
     vision = config.vision_config
     processor = tiny_qwen3_vl_processor(
         image_size=image_size,

@@ -17,15 +17,22 @@ each tap.
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 import torch
 from torch import nn
 
+from vla_adapter.backbones.families import Family, family_of, find_decoder
 from vla_adapter.heads.base import BackboneFeatures
+
+LOCAL_FOLDER_HINT = (
+    "download it where the hub is reachable (huggingface-cli download ID --local-dir DIR) and pass that folder "
+    "(PolicyConfig.backbone=DIR)"
+)
 
 
 def check_taps(layers: Sequence[int], num_layers: int) -> tuple[int, ...]:
@@ -83,6 +90,8 @@ class VLMBackbone(nn.Module):
 
     ``layers``: tap indices into the hidden states (see the module docstring): -1 = last layer (after the final
     norm), -2 = the layer before, 0 = embeddings. ``hidden_size`` is D, ``num_layers`` the decoder depth.
+    Decoder layers after the deepest tap are not run (``depth`` of them are). The prompt format comes from
+    ``family`` (looked up from the model's config class, see :mod:`vla_adapter.backbones.families`).
     """
 
     def __init__(self, model: nn.Module, processor, layers: Sequence[int] = (-3, -2, -1)):
@@ -93,6 +102,14 @@ class VLMBackbone(nn.Module):
         self.hidden_size: int = text_config.hidden_size
         self.num_layers: int = text_config.num_hidden_layers
         self.layers: tuple[int, ...] = check_taps(layers, self.num_layers)
+        # decoder layers that must run: hidden_states[i] is the output of layer i, so the deepest tap decides
+        self.depth: int = max(t % (self.num_layers + 1) for t in self.layers)
+        self.family: Family = family_of(model)
+
+    @property
+    def base_model(self) -> nn.Module:
+        """The transformers model, unwrapped from peft if LoRA was applied."""
+        return self.model.get_base_model() if hasattr(self.model, "get_base_model") else self.model
 
     @property
     def num_taps(self) -> int:
@@ -107,7 +124,15 @@ class VLMBackbone(nn.Module):
         return next(self.model.parameters()).dtype
 
     def prompts(self, num_cameras: Sequence[int], instructions: Sequence[str]) -> list[str]:
-        """Chat-formatted prompt per sample: one image placeholder per camera, then the instruction."""
+        """Prompt per sample: one image placeholder per camera, then the instruction.
+
+        'chat' families use the processor's chat template (a user turn, then the assistant prefix); 'prefix'
+        families (PaliGemma) write the processor's image token once per camera before the raw instruction,
+        and the processor adds ``<bos>`` and the trailing newline.
+        """
+        if self.family.prompt == "prefix":
+            token = self.processor.image_token
+            return [token * n + instruction for n, instruction in zip(num_cameras, instructions, strict=True)]
         if getattr(self.processor, "chat_template", None) is None:
             raise ValueError(f"{type(self.processor).__name__} has no chat_template; set processor.chat_template")
         texts = []
@@ -146,7 +171,9 @@ class VLMBackbone(nn.Module):
             padding_side="right",
             return_tensors="pt",
         )
-        return dict(inputs)
+        inputs = dict(inputs)
+        inputs.pop("labels", None)  # PaliGemma's processor adds LM labels; we never want the LM loss
+        return inputs
 
     def forward(self, inputs: dict[str, torch.Tensor]) -> BackboneFeatures:
         """inputs: the dict from :meth:`prepare`. Returns hidden (B, K, L, D) at ``self.layers``, mask (B, L)."""
@@ -156,23 +183,54 @@ class VLMBackbone(nn.Module):
             for k, v in inputs.items()
         }
         kwargs = {"output_hidden_states": True, "return_dict": True, "use_cache": False}
-        base = self.model.get_base_model() if hasattr(self.model, "get_base_model") else self.model  # peft-wrapped
-        if _accepts(base.forward, "logits_to_keep"):
+        if _accepts(self.base_model.forward, "logits_to_keep"):
             kwargs["logits_to_keep"] = 1  # the LM head's logits are not needed: compute one position, not L
-        out = self.model(**inputs, **kwargs)
+        with self._truncated():
+            out = self.model(**inputs, **kwargs)
         hidden_states = getattr(out, "hidden_states", None)
         if hidden_states is None:
-            raise RuntimeError(f"{type(self.model).__name__} returned no hidden_states with output_hidden_states=True")
-        if len(hidden_states) != self.num_layers + 1:
+            raise RuntimeError(
+                f"{type(self.model).__name__} returned no hidden_states with output_hidden_states=True; "
+                "VLMBackbone needs a model whose forward returns them"
+            )
+        if len(hidden_states) != self.depth + 1:
             raise RuntimeError(
                 f"{type(self.model).__name__} returned {len(hidden_states)} hidden states, "
-                f"expected num_layers + 1 = {self.num_layers + 1}"
+                f"expected 1 + {self.depth} decoder layers run"
             )
-        hidden = torch.stack([hidden_states[t] for t in self.layers], dim=1)  # (B, K, L, D)
+        taps = [t % (self.num_layers + 1) for t in self.layers]  # non-negative, all <= depth
+        hidden = torch.stack([hidden_states[t] for t in taps], dim=1)  # (B, K, L, D)
         mask = inputs.get("attention_mask")
         if mask is None:
             mask = torch.ones(hidden.shape[0], hidden.shape[2], dtype=torch.bool, device=hidden.device)
         return BackboneFeatures(hidden=hidden, mask=mask.bool())  # mask (B, L), True = real token
+
+    @contextlib.contextmanager
+    def _truncated(self) -> Iterator[None]:
+        """Run only the first ``depth`` decoder layers (as GR00T truncates its LLM), restoring the model after.
+
+        The layer list is cut for the duration of the call, and transformers is told not to replace the last
+        recorded state by the final-norm output (``tie_last_hidden_states``), so every tap holds exactly what
+        the full model would give at that index. Nothing changes when the deepest tap is the last layer.
+        """
+        if self.depth == self.num_layers:
+            yield
+            return
+        parent, attr = find_decoder(self.base_model, self.num_layers)
+        text_config = self.base_model.config.get_text_config()
+        full = getattr(parent, attr)
+        had_tie = "tie_last_hidden_states" in text_config.__dict__
+        old_tie = text_config.__dict__.get("tie_last_hidden_states")
+        setattr(parent, attr, nn.ModuleList(list(full)[: self.depth]))
+        text_config.tie_last_hidden_states = False
+        try:
+            yield
+        finally:
+            setattr(parent, attr, full)
+            if had_tie:
+                text_config.tie_last_hidden_states = old_tie
+            else:
+                del text_config.tie_last_hidden_states
 
     def encode(self, images: Sequence[Sequence], instructions: Sequence[str]) -> BackboneFeatures:
         """``forward(prepare(images, instructions))``."""
@@ -200,9 +258,17 @@ class VLMBackbone(nn.Module):
             # IMPORTANT: transformers 5.27 does not pass local_files_only on to its peft adapter lookup, which
             # then retries the hub for ~25 s offline; pass it there too.
             adapter_kwargs = {"local_files_only": local_only, **user_adapter_kwargs}
-            model = AutoModelForImageTextToText.from_pretrained(
-                name_or_path, local_files_only=local_only, adapter_kwargs=adapter_kwargs, **model_kwargs
-            )
+            try:
+                model = AutoModelForImageTextToText.from_pretrained(
+                    name_or_path, local_files_only=local_only, adapter_kwargs=adapter_kwargs, **model_kwargs
+                )
+            except ValueError as error:
+                if "trust_remote_code" in str(error) and not model_kwargs.get("trust_remote_code"):
+                    raise ValueError(
+                        f"{name_or_path!r} ships its own model code; read it, then pass trust_remote_code=True "
+                        "(PolicyConfig.backbone_options) to run it"
+                    ) from None
+                raise
             proc = (
                 processor
                 if processor is not None
@@ -218,12 +284,12 @@ class VLMBackbone(nn.Module):
             except OSError as cached_error:
                 if local_files_only or os.environ.get("HF_HUB_OFFLINE", "0") not in ("", "0", "false", "False"):
                     raise OSError(
-                        f"cannot reach hub id {name_or_path!r} offline (not in the local cache); pass a local folder"
+                        f"cannot reach hub id {name_or_path!r} offline (not in the local cache); {LOCAL_FOLDER_HINT}"
                     ) from cached_error
                 try:
                     model, proc = load(local_only=False)
                 except OSError as error:
-                    raise OSError(f"cannot reach hub id {name_or_path!r} offline; pass a local folder") from error
+                    raise OSError(f"cannot reach hub id {name_or_path!r} offline; {LOCAL_FOLDER_HINT}") from error
         if getattr(proc, "image_processor", None) is None:
             raise ValueError(
                 f"AutoProcessor loaded a {type(proc).__name__} with no image processor from {name_or_path!r} "

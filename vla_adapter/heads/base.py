@@ -84,7 +84,10 @@ class ActionHead(nn.Module):
         actions: torch.Tensor,  # (B, H, A), normalized
         state: torch.Tensor | None = None,  # (B, S), normalized
         action_mask: torch.Tensor | None = None,  # (B, H) or (B, H, A) bool, True = real
+        noise: torch.Tensor | None = None,  # (B, H, A): the training noise, drawn by the head when None
+        time: torch.Tensor | None = None,  # (B,): the training times, drawn by the head when None
     ) -> dict[str, torch.Tensor]:
+        """``{"loss": scalar, ...its parts}``."""
         raise NotImplementedError
 
     def sample_actions(

@@ -147,21 +147,38 @@ class FlowMatchingHead(ActionHead):
         """Everything derived from the features (key/values, pooled conditioning): once per call."""
         return self.net.encode(features, state)
 
-    def compute_loss(self, features, actions, state=None, action_mask=None):
-        self.check_inputs(features, state, actions)
+    def draw_noise_and_time(self, batch_size: int, device=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The training randomness of ``batch_size`` samples: x0 (B, H, A) and t (B,), from the global RNG."""
         cfg = self.config
-        mask = expand_action_mask(action_mask, actions)  # (B, H, A) float
-        ctx = self.encode(features, state)
-        x1 = actions * mask  # (B, H, A); padded entries -> 0 so their values never reach the network
-        x0 = self.initial_noise(x1)
+        shape = (batch_size, cfg.horizon, cfg.action_dim)
+        x0 = torch.zeros(shape, device=device) if cfg.zero_noise else torch.randn(shape, device=device)
         t = sample_time(
             cfg.time_schedule,
-            x1.shape[0],
+            batch_size,
             alpha=cfg.time_beta_alpha,
             beta=cfg.time_beta_beta,
             s=cfg.time_s,
-            device=x1.device,
-        ).to(x1.dtype)  # (B,)
+            device=device,
+        )
+        return x0, t
+
+    def compute_loss(self, features, actions, state=None, action_mask=None, noise=None, time=None):
+        """``noise`` (B, H, A) and ``time`` (B,) override the random draws (e.g. per-sample seeded draws, so a
+        result does not depend on how a batch is split over processes or accumulation steps)."""
+        self.check_inputs(features, state, actions)
+        mask = expand_action_mask(action_mask, actions)  # (B, H, A) float
+        ctx = self.encode(features, state)
+        x1 = actions * mask  # (B, H, A); padded entries -> 0 so their values never reach the network
+        if noise is None or time is None:
+            drawn_noise, drawn_time = self.draw_noise_and_time(x1.shape[0], x1.device)
+            noise = drawn_noise if noise is None else noise
+            time = drawn_time if time is None else time
+        if tuple(noise.shape) != tuple(x1.shape) or tuple(time.shape) != (x1.shape[0],):
+            raise ValueError(
+                f"noise must be {tuple(x1.shape)} and time ({x1.shape[0]},), got "
+                f"{tuple(noise.shape)} and {tuple(time.shape)}"
+            )
+        x0, t = noise.to(x1), time.to(x1)
         x_t = interpolate(x0, x1, t)
         v = self.velocity(x_t, t, ctx)  # (B, H, A)
         flow_loss = masked_mse(v, velocity_target(x0, x1), mask)
