@@ -1,6 +1,6 @@
-"""The ``vla-adapter`` command. Subcommands: ``heads`` (what can be built), ``version``.
+"""The ``vla-adapter`` command. Subcommands: ``heads`` (what can be built), ``generate`` (scripted demos), ``version``.
 
-Later subcommands (``generate``, ``eval``, ``bench``) register here the same way.
+Later subcommands (``eval``, ``bench``) register here the same way.
 """
 
 from __future__ import annotations
@@ -29,6 +29,33 @@ def _heads(args) -> int:
     return 0
 
 
+def _generate(args) -> int:
+    from vla_adapter.data.generate import generate
+
+    tasks = None
+    if args.tasks:
+        try:
+            tasks = [int(t) for t in args.tasks.split(",") if t.strip()]
+        except ValueError:
+            print(f"error: --tasks must be comma-separated integers, got {args.tasks!r}", file=sys.stderr)
+            return 2
+    try:
+        gen = generate(
+            args.suite, args.episodes_per_task, args.out, tasks=tasks, resolution=args.resolution, seed=args.seed,
+            noise=args.noise, max_attempts=args.max_attempts, fast_render=args.fast_render,
+        )  # fmt: skip
+    except (ValueError, KeyError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    for task, rec in gen["tasks"].items():
+        print(
+            f"task {task}: expert success {rec['successes']}/{rec['attempts']}, kept {rec.get('kept_episodes', 0)} "
+            f"episodes / {rec.get('kept_frames', 0)} frames, {rec['time_s']:.1f} s"
+        )
+    print(f"wrote {args.out} ({gen['total_episodes']} episodes, {gen['total_frames']} frames)")
+    return 0
+
+
 def _version(_args) -> int:
     from vla_adapter import __version__
 
@@ -42,6 +69,17 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("heads", help="list the registered action heads and their options")
     p.add_argument("-v", "--verbose", action="store_true", help="print every option with its default")
     p.set_defaults(func=_heads)
+    p = sub.add_parser("generate", help="write scripted demonstrations (LIBERO, Meta-World) as a LeRobot dataset")
+    p.add_argument("--suite", required=True, help="a LIBERO suite (libero_object) or metaworld:<task>[,<task>...]")
+    p.add_argument("--episodes-per-task", type=int, required=True, help="successful episodes to keep per task")
+    p.add_argument("--out", required=True, help="dataset folder; an existing one is continued (resumable)")
+    p.add_argument("--tasks", default=None, help="comma-separated task ids (default: all tasks of the suite)")
+    p.add_argument("--resolution", type=int, default=128, help="camera images are RxR (Meta-World: 0 = no camera)")
+    p.add_argument("--seed", type=int, default=0, help="LIBERO: first init state; Meta-World: episode seeds")
+    p.add_argument("--noise", type=float, default=0.0, help="Meta-World: std of Gaussian noise on expert actions")
+    p.add_argument("--max-attempts", type=int, default=None, help="attempts per task (default 3 * episodes + 5)")
+    p.add_argument("--fast-render", action="store_true", help="no MSAA/shadows/reflections: faster, pixels differ")
+    p.set_defaults(func=_generate)
     sub.add_parser("version", help="print the package version").set_defaults(func=_version)
     args = parser.parse_args(argv)
     return args.func(args)

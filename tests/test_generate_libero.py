@@ -1,0 +1,47 @@
+"""LIBERO demonstrations: one real libero_object episode, generated and read back through the reader."""
+
+import json
+
+import numpy as np
+import pytest
+
+from vla_adapter.data import ChunkedDataset, LeRobotDataset, collate, compute_stats
+from vla_adapter.data.generate import generate
+from vla_adapter.envs.libero import CONTROL_HZ, NUM_SETTLE_STEPS, SUITE_MAX_STEPS, rotate_180
+
+
+def test_rotation_convention():
+    img = np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3)
+    np.testing.assert_array_equal(rotate_180(img), img[::-1, ::-1])
+    np.testing.assert_array_equal(rotate_180(rotate_180(img)), img)
+    assert SUITE_MAX_STEPS["libero_object"] == 280 and NUM_SETTLE_STEPS == 10 and CONTROL_HZ == 20
+
+
+@pytest.mark.slow
+def test_libero_object_generate_and_read_back(tmp_path):
+    out = tmp_path / "lo"
+    gen = generate("libero_object", 1, out, tasks=[3], resolution=32, fast_render=True, progress=False)
+    rec = gen["tasks"]["3"]
+    assert rec["attempts"] == 1 and rec["successes"] == 1 and rec["success_rate"] == 1.0
+    ds = LeRobotDataset(out)
+    assert ds.fps == 20 and ds.num_episodes == 1 and len(ds) == rec["kept_frames"] < SUITE_MAX_STEPS["libero_object"]
+    assert ds.episodes[0]["success"] is True and ds.episodes[0]["init_state_index"] == 0
+    frame = ds[0]
+    assert frame["task"] == "pick up the bbq sauce and place it in the basket"
+    assert frame["observation.images.image"].shape == (32, 32, 3) == frame["observation.images.wrist_image"].shape
+    assert frame["observation.state"].shape == (8,) and frame["action"].shape == (7,)
+    assert frame["observation.environment_state"].shape == (14,)
+    assert set(np.unique(ds.action[:, 6])) == {-1.0, 1.0}  # the gripper closes and opens again
+    assert ds.action[-1, 6] == -1.0  # the episode shows the release, not only the moment of success
+    # upright after the 180 degree rotation: the floor (lighter) fills the bottom of the agent view
+    img = frame["observation.images.image"].astype(float)
+    assert img[-8:].mean() > img[:4].mean() - 40
+    obj, basket = ds.extra["observation.environment_state"][-1, :3], ds.extra["observation.environment_state"][-1, 7:10]
+    assert np.abs(obj[:2] - basket[:2]).max() < 0.061  # in the basket at the end
+    stats, binary = compute_stats(ds)
+    assert binary["action"] == [6]  # the gripper command is binary: the candidate raw dim
+    assert stats["observation.state"]["min"][2] < stats["observation.state"]["max"][2]
+    batch = collate([ChunkedDataset(ds, horizon=8)[i] for i in (0, len(ds) - 1)])
+    assert batch["action"].shape == (2, 8, 7) and batch["action_is_pad"][1, 1:].all()
+    meta = json.loads((out / "meta/generation.json").read_text())
+    assert meta["total_frames"] == len(ds) and meta["time_s"] > 0

@@ -1,0 +1,67 @@
+"""Meta-World demonstrations from the benchmark's experts, read back through the reader; resumable."""
+
+import json
+
+import numpy as np
+import pytest
+
+from vla_adapter.data import ChunkedDataset, LeRobotDataset, collate, compute_stats, load_stats
+from vla_adapter.data.generate import generate
+from vla_adapter.envs.metaworld import instruction
+
+
+def test_metaworld_generate_read_back_and_resume(tmp_path):
+    out = tmp_path / "mw"
+    gen = generate(
+        "metaworld:push-v3,reach-v3", 1, out, resolution=32, seed=0, noise=0.05, fast_render=True, progress=False
+    )
+    assert gen["tasks"]["push-v3"]["kept_episodes"] == 1 and gen["tasks"]["reach-v3"]["kept_episodes"] == 1
+    ds = LeRobotDataset(out)
+    assert ds.fps == 80 and ds.num_episodes == 2 and ds.version == "v2.1"
+    frame = ds[0]
+    assert frame["observation.images.image"].shape == (32, 32, 3)
+    assert frame["observation.state"].shape == (39,) and frame["action"].shape == (4,)
+    assert frame["task"] == instruction("push-v3") == "push the puck to the goal"
+    assert ds[len(ds) - 1]["task"] == "reach to the goal position"
+    assert all(ep["success"] for ep in ds.episodes.values())
+    assert np.abs(ds.action).max() <= 1.0
+    meta = json.loads((out / "meta/generation.json").read_text())
+    rec = meta["tasks"]["push-v3"]
+    assert rec["success_rate"] == rec["successes"] / rec["attempts"] > 0 and rec["kept_frames"] == len(
+        [i for i in range(len(ds)) if ds.episode_index[i] == 0]
+    )
+    stats, _ = compute_stats(ds)
+    assert load_stats(out) == json.loads(json.dumps(stats))  # written by generate, next to the data
+    assert len(stats["observation.state"]["mean"]) == 39 and len(stats["action"]["q99"]) == 4
+    batch = collate([ChunkedDataset(ds, horizon=5)[i] for i in (0, len(ds) - 1)])
+    assert batch["action"].shape == (2, 5, 4) and batch["action_is_pad"][1].tolist() == [False] + [True] * 4
+
+    # an interrupted run leaves unlisted files behind: a rerun removes them and continues where it stopped
+    orphan = out / "data/chunk-000/episode_000002.parquet"
+    orphan.write_bytes(b"half-written")
+    (out / "data/chunk-000/episode_000003.parquet.tmp").write_bytes(b"x")
+    first = {e: ds.episodes[e]["noise_seed"] for e in ds.episodes}
+    gen = generate(
+        "metaworld:push-v3,reach-v3",
+        2,
+        out,
+        tasks=[0],
+        resolution=32,
+        seed=0,
+        noise=0.05,
+        fast_render=True,
+        progress=False,
+    )
+    assert not (out / "data/chunk-000/episode_000003.parquet.tmp").exists()
+    ds = LeRobotDataset(out)
+    assert ds.num_episodes == 3 and gen["tasks"]["push-v3"]["kept_episodes"] == 2
+    assert {e: ds.episodes[e]["noise_seed"] for e in (0, 1)} == first  # earlier episodes untouched
+    assert ds.episodes[2]["task_id"] == "push-v3" and ds.episodes[2]["attempt"] >= 1
+    with pytest.raises(ValueError, match="was generated with"):
+        generate("metaworld:push-v3,reach-v3", 2, out, resolution=64, progress=False)
+
+
+def test_metaworld_without_camera(tmp_path):
+    generate("metaworld:reach-v3", 1, tmp_path / "mw", resolution=0, fast_render=True, progress=False)
+    ds = LeRobotDataset(tmp_path / "mw")
+    assert ds.map.cameras == {} and ds[0]["observation.state"].shape == (39,)

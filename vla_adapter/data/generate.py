@@ -1,0 +1,234 @@
+"""Scripted demonstrations written as LeRobot v2.1 datasets: ``vla-adapter generate``.
+
+    generate("libero_object", episodes_per_task=50, out="data/libero_object", resolution=128)
+    generate("metaworld:pick-place-v3,push-v3", episodes_per_task=50, out="data/mw", noise=0.1)
+
+LIBERO (``libero_object``): the scripted expert of ``envs/libero_expert.py`` from the benchmark's init
+states, cycled (attempt k of a task uses init state (seed + k) mod 50), after the 10 no-op settling
+steps; frames of both cameras at ``resolution`` rotated 180 degrees (see ``envs/libero.py``), the 8-d
+state, the 7-d action, the instruction, and the privileged ``observation.environment_state`` (target
+object pos + xyzw quat, basket pos + quat: 14-d). Meta-World: attempt k of a task uses the MT1
+benchmark's goal/object positions k mod 50 (drawn with ``seed``), the benchmark's expert with optional
+Gaussian action noise (std ``noise``, then clipped to [-1, 1]), the 39-d observation as state, the
+4-d action, the ``corner`` camera when ``resolution`` > 0; an episode ends at the first
+``info["success"]``. Only successful episodes are kept.
+
+``meta/normalization_stats.json`` gets the statistics of the whole dataset at the end of every run, and
+``meta/generation.json`` holds per task: attempts, successes, the expert's success rate, kept episodes
+and frames, and the generation time. A rerun with the same arguments continues where an interrupted
+one stopped (episodes are written atomically, see ``writer.py``). ``fast_render`` turns off MSAA and
+shadows (and LIBERO's reflections): ~2-3x faster on software GL, slightly different pixels; for tests and
+CPU benchmarks, not for datasets meant to match the published ones.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from vla_adapter.data.writer import LeRobotWriter, atomic_write_text
+
+LIBERO_EXPERTS = ("libero_object",)  # suites with a scripted expert
+GENERATION_FILE = "meta/generation.json"
+
+
+def parse_suite(suite: str, tasks: list[int] | None) -> tuple[str, list]:
+    """('libero', [task ids]) or ('metaworld', [task names]); one-line errors for unknown names or ids."""
+    if suite.startswith("metaworld:"):
+        from vla_adapter.envs.metaworld import check_tasks
+
+        names = check_tasks([t for t in suite.split(":", 1)[1].split(",") if t])
+        if not names:
+            raise ValueError("metaworld: needs at least one task, e.g. metaworld:pick-place-v3")
+        if tasks is not None:
+            bad = [t for t in tasks if not 0 <= t < len(names)]
+            if bad:
+                raise ValueError(f"task ids {bad} are not in {suite} (it has tasks 0..{len(names) - 1})")
+            names = [names[t] for t in tasks]
+        return "metaworld", names
+    from vla_adapter.envs.libero import SUITE_MAX_STEPS, benchmark_suite, check_task_ids
+
+    if suite not in SUITE_MAX_STEPS:
+        raise ValueError(
+            f"unknown suite {suite!r}; use one of {sorted(SUITE_MAX_STEPS)} or metaworld:<task>[,<task>...]"
+        )
+    if suite not in LIBERO_EXPERTS:
+        raise ValueError(f"no scripted expert for {suite!r} yet; suites with one: {list(LIBERO_EXPERTS)}")
+    ids = list(range(benchmark_suite(suite).n_tasks)) if tasks is None else check_task_ids(suite, list(tasks))
+    return "libero", ids
+
+
+def _libero_features(resolution: int) -> dict:
+    img = {"dtype": "image", "shape": [resolution, resolution, 3], "names": ["height", "width", "channel"]}
+    pose = ["x", "y", "z", "qx", "qy", "qz", "qw"]
+    return {
+        "observation.images.image": img,
+        "observation.images.wrist_image": dict(img),
+        "observation.state": {
+            "dtype": "float32", "shape": [8],
+            "names": ["eef_x", "eef_y", "eef_z", "eef_axis_angle_x", "eef_axis_angle_y", "eef_axis_angle_z",
+                      "gripper_qpos_left", "gripper_qpos_right"],
+        },
+        "action": {"dtype": "float32", "shape": [7], "names": ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"]},
+        "observation.environment_state": {
+            "dtype": "float32", "shape": [14], "names": [f"object_{n}" for n in pose] + [f"basket_{n}" for n in pose],
+        },
+    }  # fmt: skip
+
+
+def _metaworld_features(resolution: int) -> dict:
+    feats = {
+        "observation.state": {"dtype": "float32", "shape": [39], "names": None},
+        "action": {"dtype": "float32", "shape": [4], "names": ["dx", "dy", "dz", "gripper"]},
+    }
+    if resolution:
+        feats["observation.images.image"] = {
+            "dtype": "image", "shape": [resolution, resolution, 3], "names": ["height", "width", "channel"]
+        }  # fmt: skip
+    return feats
+
+
+def _stack(frames: list[dict]) -> dict[str, np.ndarray]:
+    return {k: np.stack([f[k] for f in frames]) for k in frames[0] if k != "task"}
+
+
+def rollout_libero(env, expert, init_index: int, record: bool = True) -> tuple[dict | None, bool, int]:
+    """One expert episode: (frames or None, success, steps)."""
+    obs = env.reset(init_index)
+    expert.reset(env)
+    target, basket = expert.target, expert.basket
+    frames, steps = [], 0
+    while steps < env.max_steps and not expert.done:
+        action = expert.act(env).astype(np.float32)
+        if record:
+            o = env.raw_obs
+            env_state = np.concatenate(
+                [o[f"{target}_pos"], o[f"{target}_quat"], o[f"{basket}_pos"], o[f"{basket}_quat"]]
+            )
+            frames.append({**obs, "action": action, "observation.environment_state": env_state.astype(np.float32)})
+        obs, _, _, _ = env.step(action)
+        steps += 1
+    success = bool(env.env.env._check_success())  # the benchmark's check, in the final state (after release)
+    return (_stack(frames) if record and frames else None), success, steps
+
+
+def rollout_metaworld(env, episode: int, noise: float, noise_seed: int = 0, record: bool = True):
+    """One expert episode on the benchmark's positions ``episode`` (mod 50): (frames or None, success, steps)."""
+    obs = env.reset(episode)
+    rng = np.random.default_rng(noise_seed)
+    frames, steps, success = [], 0, False
+    while steps < env.max_steps and not success:
+        action = env.expert_action()
+        if noise:
+            action = np.clip(action + rng.normal(0.0, noise, action.shape), -1.0, 1.0).astype(np.float32)
+        if record:
+            frames.append({**obs, "action": action})
+        obs, _, success, _ = env.step(action)
+        steps += 1
+    return (_stack(frames) if record and frames else None), success, steps
+
+
+def generate(
+    suite: str,
+    episodes_per_task: int,
+    out: str | Path,
+    tasks: list[int] | None = None,
+    resolution: int = 128,
+    seed: int = 0,
+    noise: float = 0.0,
+    max_attempts: int | None = None,
+    fast_render: bool = False,
+    progress: bool = True,
+) -> dict:
+    """Writes (or continues) the dataset at ``out``; returns the content of meta/generation.json."""
+    if episodes_per_task < 1:
+        raise ValueError(f"--episodes-per-task must be >= 1, got {episodes_per_task}")
+    if resolution < 0:
+        raise ValueError(f"--resolution must be >= 0, got {resolution}")
+    kind, task_list = parse_suite(suite, tasks)  # before any heavy work
+    if kind == "libero" and not resolution:
+        raise ValueError("LIBERO datasets need cameras: --resolution must be > 0")
+    max_attempts = max_attempts or 3 * episodes_per_task + 5
+    out = Path(out)
+    if kind == "libero":
+        from vla_adapter.envs.libero import CONTROL_HZ
+
+        fps, features, robot = CONTROL_HZ, _libero_features(resolution), "panda"
+    else:
+        fps, features, robot = 80, _metaworld_features(resolution), "sawyer"  # Meta-World dt = 0.0125 s
+    gen_path = out / GENERATION_FILE
+    gen = json.loads(gen_path.read_text()) if gen_path.is_file() else {}
+    args = {"suite": suite, "resolution": resolution, "seed": seed, "noise": noise}
+    if gen and gen.get("args") != args:
+        raise ValueError(f"{out} was generated with {gen.get('args')}; rerun with those arguments or use a new --out")
+    writer = LeRobotWriter(out, fps=fps, features=features, robot_type=robot)
+    gen.setdefault("args", args)
+    per_task = gen.setdefault("tasks", {})
+    for ep in writer.episode_meta():  # episodes on disk are the truth; generation.json may lag by one
+        rec = per_task.setdefault(str(ep["task_id"]), {"attempts": 0, "successes": 0, "time_s": 0.0})
+        rec["attempts"] = max(rec["attempts"], ep["attempt"] + 1)
+    kept = {str(t): [e for e in writer.episode_meta() if str(e["task_id"]) == str(t)] for t in task_list}
+    for key, eps in kept.items():
+        if key in per_task:
+            per_task[key]["successes"] = max(per_task[key]["successes"], len(eps))
+
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=len(task_list) * episodes_per_task, initial=sum(min(len(v), episodes_per_task) for v in kept.values()),
+        desc=f"generate {suite}", unit="ep", disable=not progress,
+    )  # fmt: skip
+    for task in task_list:
+        key = str(task)
+        rec = per_task.setdefault(key, {"attempts": 0, "successes": 0, "time_s": 0.0})
+        if len(kept[key]) >= episodes_per_task or rec["attempts"] >= max_attempts:
+            continue
+        t0 = time.perf_counter()
+        if kind == "libero":
+            from vla_adapter.envs.libero import LiberoEnv
+            from vla_adapter.envs.libero_expert import LiberoObjectExpert
+
+            env, expert = LiberoEnv(suite, task, resolution, fast_render=fast_render), LiberoObjectExpert()
+            rec["instruction"] = env.task.instruction
+        else:
+            from vla_adapter.envs.metaworld import MetaWorldEnv, instruction
+
+            env = MetaWorldEnv(task, seed=seed, resolution=resolution or None, fast_render=fast_render)
+            rec["instruction"] = instruction(task)
+        while len(kept[key]) < episodes_per_task and rec["attempts"] < max_attempts:
+            attempt = rec["attempts"]
+            if kind == "libero":
+                init_index = (seed + attempt) % len(env.task.init_states)
+                frames, success, steps = rollout_libero(env, expert, init_index)
+                meta = {"task_id": task, "attempt": attempt, "init_state_index": init_index}
+            else:
+                # per attempt, so a resumed run draws what an uninterrupted one would
+                noise_seed = seed * 100_003 + attempt
+                frames, success, steps = rollout_metaworld(env, attempt, noise, noise_seed)
+                meta = {"task_id": task, "attempt": attempt, "variation": attempt % 50, "noise_seed": noise_seed}
+            if success:
+                writer.add_episode(frames, rec["instruction"], extra={**meta, "success": True})
+                kept[key].append(meta)
+                bar.update(1)
+            rec["attempts"] = attempt + 1
+            rec["successes"] += int(success)
+            rec["success_rate"] = rec["successes"] / rec["attempts"]
+            rec["kept_episodes"] = len(kept[key])
+            rec["kept_frames"] = sum(e["length"] for e in writer.episode_meta() if str(e["task_id"]) == key)
+            rec["time_s"] = round(rec["time_s"] + time.perf_counter() - t0, 2)
+            t0 = time.perf_counter()
+            gen["total_episodes"], gen["total_frames"] = writer.num_episodes, writer.info["total_frames"]
+            gen["time_s"] = round(sum(r["time_s"] for r in per_task.values()), 2)
+            atomic_write_text(gen_path, json.dumps(gen, indent=2))
+            bar.set_postfix(task=key, success=f"{rec['successes']}/{rec['attempts']}")
+        env.close()
+    bar.close()
+    if writer.num_episodes:  # the normalization statistics next to the data (meta/normalization_stats.json)
+        from vla_adapter.data.lerobot import LeRobotDataset
+        from vla_adapter.data.stats import compute_stats, save_stats
+
+        save_stats(compute_stats(LeRobotDataset(out))[0], out)
+    return gen
