@@ -10,7 +10,7 @@ export MESA_SHADER_CACHE_DIR := $(CURDIR)/.cache/mesa
 export MUJOCO_GL ?= egl
 export TOKENIZERS_PARALLELISM := false
 
-.PHONY: install test test-fast lint format clean
+.PHONY: install test test-fast lint format clean demo
 
 install: $(STAMP)
 
@@ -21,6 +21,11 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q torch==2.13.0
 	$(PY) -m pip install -q -e ".[all]"
 	@touch $(STAMP)
+
+# The main job: fine-tune the tiny offline Qwen3-VL + flow/INN head on scripted libero_object demos
+# (generated on first use into .cache/datasets, reused after). ARGS passes flags and key=value overrides.
+demo: install
+	$(VENV)/bin/accelerate launch --num_processes 1 --cpu recipes/libero_flow_inn.py $(ARGS)
 
 # The full suite (what CI runs).
 test: install

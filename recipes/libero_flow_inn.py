@@ -1,0 +1,17 @@
+"""Qwen3-VL backbone (last three layers) + flow matching with the INN adapter (one step) on LIBERO.
+
+    accelerate launch recipes/libero_flow_inn.py                        # embedded default: tiny offline Qwen3-VL,
+                                                                   # scripted libero_object demos (generated once)
+    accelerate launch recipes/libero_flow_inn.py --max-steps 50 --output-dir outputs/try train.batch_size=4
+    accelerate launch recipes/libero_flow_inn.py --preset qwen3vl-4b    # Qwen3-VL-4B, a published LeRobot LIBERO set
+    accelerate launch recipes/libero_flow_inn.py --resume               # continue the latest checkpoint
+
+Presets, flags and key=value overrides: vla_adapter/recipes.py.
+"""
+
+import sys
+
+from vla_adapter.recipes import main
+
+if __name__ == "__main__":
+    sys.exit(main(head="flow_inn", description=__doc__.splitlines()[0]))

@@ -1,0 +1,142 @@
+"""The recipes: presets, overrides, a few-step run of each script on a tiny generated dataset, bad input."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from vla_adapter.recipes import apply_override, parse_args, preset
+
+ROOT = Path(__file__).resolve().parents[1]
+RECIPES = ROOT / "recipes"
+
+
+def run_script(args: list[str], launcher: list[str] | None = None, env_extra: dict | None = None):
+    env = {**os.environ, "PYTHONPATH": str(ROOT), **(env_extra or {})}
+    cmd = (launcher or [sys.executable]) + args
+    return subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+
+
+def test_presets_and_overrides():
+    cfg = parse_args(["--max-steps", "7", "batch_size=3", 'policy.head_options={"width": 64}', "--seed", "5"], "pi")
+    assert cfg.train.max_steps == 7 and cfg.train.batch_size == 3 and cfg.policy.head == "pi"
+    assert cfg.policy.head_options == {"width": 64} and cfg.train.seed == 5 and cfg.policy.seed == 5
+    assert cfg.data.append_object_state  # on for the embedded default ...
+    real = preset("qwen3vl-4b", "flow_inn")
+    assert not real.data.append_object_state  # ... off for the real preset
+    assert real.policy.backbone == "Qwen/Qwen3-VL-4B-Instruct" and real.policy.horizon == 8
+    assert (real.policy.head_lr, real.policy.backbone_lr, real.train.max_steps) == (1e-4, 1e-5, 30_000)
+    with pytest.raises(ValueError, match=r"unknown preset 'qwen3-vl-4b' \(did you mean 'qwen3vl-4b'\?\)"):
+        preset("qwen3-vl-4b", "pi")
+    with pytest.raises(ValueError, match=r"unknown override 'batchsize' \(did you mean 'batch_size'\?\)"):
+        parse_args(["batchsize=3"], "pi")
+    with pytest.raises(ValueError, match="ambiguous override 'seed'"):
+        parse_args(["seed=3"], "pi")
+    with pytest.raises(ValueError, match="batch_size must be > 0"):
+        parse_args(["train.batch_size=0"], "pi")
+    cfg = preset("default", "groot")
+    apply_override(cfg, "data.tasks", [0, 2])
+    assert cfg.data.tasks == [0, 2] and "t0-2" in cfg.data.embedded_path().name
+
+
+@pytest.fixture(scope="module")
+def datasets(tmp_path_factory):
+    """One real LIBERO episode and one real Meta-World episode, generated once for the module."""
+    from vla_adapter.data.generate import generate
+
+    root = tmp_path_factory.mktemp("data")
+    generate("libero_object", 1, root / "libero", tasks=[0], resolution=32, fast_render=True, progress=False)
+    generate("metaworld:reach-v3", 1, root / "mw", resolution=32, fast_render=True, progress=False)
+    return root
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("script", ["libero_flow_inn.py", "libero_pi.py", "libero_groot.py", "metaworld.py"])
+def test_each_recipe_runs_a_few_steps(script, datasets, tmp_path):
+    from vla_adapter import VLAPolicy
+
+    data = datasets / ("mw" if script == "metaworld.py" else "libero")
+    extra = [] if script == "metaworld.py" else ["--preset", "debug"]
+    args = [
+        str(RECIPES / script),
+        *extra,
+        "--dataset",
+        str(data),
+        "--output-dir",
+        str(tmp_path / "out"),
+        "--max-steps",
+        "3",
+        "train.batch_size=2",
+        "policy.image_size=32",
+    ]
+    if script == "metaworld.py":
+        args += ["train.save_every=3"]
+    launcher = None
+    if script == "libero_flow_inn.py":  # the README's main-job command
+        launcher = [str(Path(sys.executable).parent / "accelerate"), "launch", "--num_processes", "1", "--cpu"]
+    out = run_script(args, launcher)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "final loss" in out.stdout and "checkpoint:" in out.stdout
+    policy = VLAPolicy.from_pretrained(tmp_path / "out" / "checkpoints" / "step-000003" / "policy")
+    if script == "metaworld.py":
+        assert (policy.config.action_dim, policy.config.state_dim) == (4, 39)
+    else:  # 8-d robot state + 14-d privileged object state (append_object_state in the debug preset)
+        assert (policy.config.action_dim, policy.config.state_dim) == (7, 22)
+        assert "privileged object state appended" in out.stdout
+
+
+@pytest.mark.slow
+def test_bad_input_fails_in_one_line_before_training(datasets, tmp_path):
+    missing = run_script([str(RECIPES / "libero_pi.py"), "--dataset", str(tmp_path / "nope")])
+    assert missing.returncode == 2 and "not found" in missing.stderr
+    assert len(missing.stderr.strip().splitlines()) == 1
+    (tmp_path / "notlerobot").mkdir()
+    bad = run_script([str(RECIPES / "libero_pi.py"), "--dataset", str(tmp_path / "notlerobot")])
+    assert bad.returncode == 2 and "info.json" in bad.stderr
+    out = tmp_path / "out"
+    common = [
+        "--dataset",
+        str(datasets / "mw"),
+        "--output-dir",
+        str(out),
+        "--max-steps",
+        "1",
+        "train.batch_size=2",
+        "policy.image_size=32",
+    ]
+    assert run_script([str(RECIPES / "metaworld.py"), *common]).returncode == 0
+    again = run_script([str(RECIPES / "metaworld.py"), *common])
+    assert again.returncode == 2 and "holds another run's checkpoints" in again.stderr
+    mixed = run_script(
+        [
+            str(RECIPES / "libero_flow_inn.py"),
+            "--preset",
+            "debug",
+            "--dataset",
+            str(datasets / "libero"),
+            "--output-dir",
+            str(out),
+            "--max-steps",
+            "2",
+            "--resume",
+        ]
+    )
+    assert mixed.returncode == 2 and "was trained with action_dim=4 but this run has 7" in mixed.stderr
+    too_many = os.cpu_count() + 1
+    launch = run_script(
+        [str(RECIPES / "libero_pi.py"), "--preset", "debug", "--output-dir", str(tmp_path / "many")],
+        [
+            str(Path(sys.executable).parent / "accelerate"),
+            "launch",
+            "--multi_gpu",
+            "--num_processes",
+            str(too_many),
+            "--main_process_port",
+            "29518",
+        ],
+        {"ACCELERATE_USE_CPU": "1"},
+    )
+    assert launch.returncode != 0 and f"asks for {too_many} processes" in launch.stderr
+    assert not (tmp_path / "many").exists()

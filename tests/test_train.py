@@ -1,0 +1,132 @@
+"""The trainer: checkpoints, exact resume after SIGKILL, accumulation and two-process equivalence, bad input."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+sys.path.insert(0, str(Path(__file__).parent))
+import train_tiny  # noqa: E402
+
+from vla_adapter import VLAPolicy  # noqa: E402
+from vla_adapter.train import TrainingError  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = str(Path(__file__).parent / "train_tiny.py")
+
+
+def weights(step_dir: Path) -> dict[str, torch.Tensor]:
+    return load_file(str(step_dir / "policy" / "model.safetensors"))
+
+
+def test_few_steps_write_loadable_checkpoints(tmp_path):
+    last = train_tiny.run(str(tmp_path), {"max_steps": 4, "save_every": 1, "keep_last": 2}, finetune="frozen")
+    names = sorted(p.name for p in (tmp_path / "checkpoints").iterdir())
+    assert names == ["step-000003", "step-000004"] and last.name == "step-000004"
+    state = json.loads((last / "state.json").read_text())
+    assert state["step"] == 4 and state["samples_seen"] == 16 and state["global_batch"] == 4
+    assert {"optimizer.safetensors", "optimizer.json", "rng_rank0.json", "policy"} <= {p.name for p in last.iterdir()}
+    policy = VLAPolicy.from_pretrained(last / "policy")
+    assert policy.config.head == "flow_inn"
+
+
+def test_refuses_another_runs_output_dir_and_mismatched_resume(tmp_path):
+    train_tiny.run(str(tmp_path), {"max_steps": 1, "save_every": 1}, finetune="frozen")
+    with pytest.raises(TrainingError, match="holds another run's checkpoints.*--resume.*--overwrite"):
+        train_tiny.run(str(tmp_path), {"max_steps": 1}, finetune="frozen")
+    with pytest.raises(TrainingError, match="trained with head='flow_inn' but this run has 'pi'"):
+        train_tiny.run(str(tmp_path), {"max_steps": 2, "resume": True}, head="pi", finetune="frozen")
+    with pytest.raises(TrainingError, match="no checkpoint"):
+        train_tiny.run(str(tmp_path / "empty"), {"resume": True}, finetune="frozen")
+    train_tiny.run(str(tmp_path), {"max_steps": 1, "overwrite": True}, finetune="frozen")  # --overwrite starts over
+
+
+def test_gradient_accumulation_matches_a_bigger_batch(tmp_path):
+    a = train_tiny.run(str(tmp_path / "a"), {"max_steps": 3, "batch_size": 8, "grad_accum": 1}, finetune="frozen")
+    b = train_tiny.run(str(tmp_path / "b"), {"max_steps": 3, "batch_size": 4, "grad_accum": 2}, finetune="frozen")
+    wa, wb = weights(a), weights(b)
+    changed = [k for k in wa if k.startswith("head.")]
+    assert changed
+    worst = max((wa[k] - wb[k]).abs().max().item() for k in changed)
+    assert worst < 3e-4, f"accumulated run differs by {worst}"
+    c = train_tiny.run(str(tmp_path / "c"), {"max_steps": 3, "batch_size": 4, "grad_accum": 1}, finetune="frozen")
+    assert max((wa[k] - weights(c)[k]).abs().max().item() for k in changed) > 1e-3  # a smaller batch does differ
+
+
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
+    with pytest.raises(TrainingError, match=r"non-finite loss .* at step \d+; stopped without saving"):
+        train_tiny.run(str(tmp_path), {"max_steps": 8, "save_every": 1}, poison=5, finetune="frozen")
+    for step_dir in (tmp_path / "checkpoints").iterdir():
+        assert step_dir.name.startswith("step-")  # no half-written folder
+        VLAPolicy.from_pretrained(step_dir / "policy")
+
+
+@pytest.mark.slow
+def test_sigkill_and_resume_ends_with_the_same_weights(tmp_path):
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    common = ["max_steps=6", "save_every=2", "keep_last=3"]
+    subprocess.run([sys.executable, SCRIPT, str(tmp_path / "full"), *common], check=True, env=env, capture_output=True)
+    proc = subprocess.Popen(
+        [sys.executable, SCRIPT, str(tmp_path / "cut"), *common],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.time() + 300
+    while not (tmp_path / "cut" / "checkpoints" / "step-000002").exists():
+        assert proc.poll() is None and time.time() < deadline, "the run ended before its first checkpoint"
+        time.sleep(0.2)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = sorted(p.name for p in (tmp_path / "cut" / "checkpoints").iterdir() if p.name.startswith("step-"))
+    assert done and done[-1] != "step-000006", "killed too late to test a resume"
+    subprocess.run(
+        [sys.executable, SCRIPT, str(tmp_path / "cut"), *common, "resume=true"],
+        check=True,
+        env=env,
+        capture_output=True,
+    )
+    ref = weights(tmp_path / "full" / "checkpoints" / "step-000006")
+    got = weights(tmp_path / "cut" / "checkpoints" / "step-000006")
+    assert ref.keys() == got.keys()
+    assert all(torch.equal(ref[k], got[k]) for k in ref)
+
+
+@pytest.mark.slow
+def test_two_processes_match_one_process_with_the_same_global_batch(tmp_path):
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "ACCELERATE_USE_CPU": "1"}
+    accelerate = str(Path(sys.executable).parent / "accelerate")
+    out = subprocess.run(
+        [
+            accelerate,
+            "launch",
+            "--multi_gpu",
+            "--num_processes",
+            "2",
+            "--main_process_port",
+            "29517",
+            SCRIPT,
+            str(tmp_path / "two"),
+            "max_steps=3",
+            "batch_size=4",
+            "finetune=frozen",
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "2 process(es), global batch 8" in out.stdout
+    one = train_tiny.run(str(tmp_path / "one"), {"max_steps": 3, "batch_size": 8}, finetune="frozen")
+    wa, wb = weights(one), weights(tmp_path / "two" / "checkpoints" / "step-000003")
+    worst = max((wa[k] - wb[k]).abs().max().item() for k in wa if k.startswith("head."))
+    # Adam turns float-order differences of near-zero gradients into differences of up to ~lr per step; a
+    # different batch moves weights by > 1e-3 here (see the accumulation test).
+    assert worst < 3e-4, f"two processes differ from one by {worst}"

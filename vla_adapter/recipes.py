@@ -1,0 +1,268 @@
+"""What the scripts in ``recipes/`` share: one config dataclass, named presets, the command line, and
+the set-up (data -> statistics -> policy -> train).
+
+    accelerate launch recipes/libero_flow_inn.py                          # the embedded default, offline
+    accelerate launch recipes/libero_pi.py --max-steps 50 train.batch_size=4 policy.horizon=4
+    accelerate launch recipes/libero_flow_inn.py --preset qwen3vl-4b      # the real setting (GPUs, hub access)
+
+Overrides are ``key=value`` pairs: a dotted path into the config (``train.batch_size=4``,
+``policy.head_options={"width":128}``) or a bare field name when only one part has it
+(``batch_size=4``). Values are JSON where they parse as JSON, else strings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import difflib
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from vla_adapter.config import PolicyConfig
+from vla_adapter.train import TrainConfig, TrainingError
+
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+OBJECT_STATE = "observation.environment_state"  # the privileged object state the scripted generator records
+
+
+@dataclass
+class DataConfig:
+    dataset: str = ""  # a LeRobot dataset folder or hub id; "" = the embedded default (generated on first use)
+    suite: str = "libero_object"  # embedded default: what to generate ('libero_object' | 'metaworld:<task>,...')
+    tasks: list[int] | None = None  # embedded default: task ids (None = every task of the suite)
+    episodes_per_task: int = 3  # embedded default: successful scripted episodes per task
+    resolution: int = 64  # embedded default: camera images are resolution² (Meta-World: 0 = no camera)
+    cache_dir: str = ".cache/datasets"  # embedded default: where generated data live (relative = the project's)
+    append_object_state: bool = False  # append the privileged object state to observation.state (see README)
+
+    def __post_init__(self):
+        if self.episodes_per_task < 1 or self.resolution < 0:
+            raise ValueError(
+                f"DataConfig: episodes_per_task must be >= 1 and resolution >= 0, got "
+                f"{self.episodes_per_task}, {self.resolution}"
+            )
+
+    def embedded_path(self) -> Path:
+        root = Path(self.cache_dir)
+        root = root if root.is_absolute() else PROJECT_ROOT / root
+        tasks = "all" if self.tasks is None else "-".join(map(str, self.tasks))
+        name = f"{self.suite.replace(':', '_').replace(',', '+')}_t{tasks}_e{self.episodes_per_task}_r{self.resolution}"
+        return root / name
+
+
+@dataclass
+class RecipeConfig:
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+
+
+def _preset_default(head: str) -> RecipeConfig:
+    """The embedded CPU default: tiny offline Qwen3-VL, scripted libero_object demos, privileged state on."""
+    return RecipeConfig(
+        policy=PolicyConfig(head=head, horizon=8, n_action_steps=8, image_size=64, head_lr=3e-4, backbone_lr=3e-5),
+        train=TrainConfig(output_dir=f"outputs/libero_{head}", max_steps=300, batch_size=8, save_every=100),
+        data=DataConfig(append_object_state=True),
+    )
+
+
+def _preset_debug(head: str) -> RecipeConfig:
+    """Seconds, end to end: one task, one episode, a few steps (tests use it)."""
+    cfg = _preset_default(head)
+    cfg.policy.image_size = 32
+    cfg.train = TrainConfig(output_dir=f"outputs/debug_{head}", max_steps=4, batch_size=2, save_every=2, warmup_steps=1)
+    cfg.data = DataConfig(tasks=[0], episodes_per_task=1, resolution=32, append_object_state=True)
+    return cfg
+
+
+def _preset_metaworld(head: str) -> RecipeConfig:
+    """Meta-World with the benchmark's experts: 39-d state, 4-d action, one camera."""
+    return RecipeConfig(
+        policy=PolicyConfig(
+            head=head, action_dim=4, state_dim=39, horizon=8, n_action_steps=8, image_size=64,
+            image_keys=["observation.images.image"], head_lr=3e-4, backbone_lr=3e-5,
+        ),
+        train=TrainConfig(output_dir=f"outputs/metaworld_{head}", max_steps=300, batch_size=8, save_every=100),
+        data=DataConfig(suite="metaworld:pick-place-v3,push-v3,door-open-v3", episodes_per_task=5, resolution=64),
+    )  # fmt: skip
+
+
+def _preset_qwen3vl_4b(head: str) -> RecipeConfig:
+    """The real setting, after starVLA's LIBERO recipe: Qwen3-VL-4B, a published LeRobot LIBERO dataset,
+    global batch 128 (16 per GPU x 8 GPUs, or raise grad_accum), 30k steps, head lr 1e-4, VLM lr 1e-5,
+    chunk 8, two 224² views, bf16. Needs GPUs and hub access (or local copies: --dataset DIR,
+    policy.backbone=DIR)."""
+    return RecipeConfig(
+        policy=PolicyConfig(
+            head=head, backbone="Qwen/Qwen3-VL-4B-Instruct", horizon=8, n_action_steps=8, image_size=224,
+            image_keys=["observation.images.image", "observation.images.wrist_image"], head_lr=1e-4, backbone_lr=1e-5,
+            normalization={"observation.state": "mean_std", "action": "mean_std"},
+        ),
+        train=TrainConfig(
+            output_dir=f"outputs/qwen3vl4b_libero_{head}", max_steps=30_000, batch_size=16, grad_accum=1,
+            warmup_steps=1000, save_every=5000, mixed_precision="auto", num_workers=8,
+        ),
+        data=DataConfig(dataset="HuggingFaceVLA/libero", append_object_state=False),
+    )  # fmt: skip
+
+
+PRESETS = {
+    "default": _preset_default,
+    "debug": _preset_debug,
+    "metaworld": _preset_metaworld,
+    "qwen3vl-4b": _preset_qwen3vl_4b,
+}
+
+
+def preset(name: str, head: str) -> RecipeConfig:
+    if name not in PRESETS:
+        close = difflib.get_close_matches(name, list(PRESETS), n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise ValueError(f"unknown preset {name!r}{hint}; presets: {', '.join(PRESETS)}")
+    return PRESETS[name](head)
+
+
+def _value(text: str):
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def apply_override(cfg: RecipeConfig, key: str, value) -> None:
+    """Sets ``part.field`` (or a bare ``field`` owned by exactly one part) and re-validates that part."""
+    parts = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
+    if "." in key:
+        part_name, name = key.split(".", 1)
+        if part_name not in parts:
+            raise ValueError(f"unknown config part {part_name!r} in {key!r}; parts: {', '.join(parts)}")
+    else:
+        owners = [p for p, obj in parts.items() if name_in(obj, key)]
+        if len(owners) != 1:
+            known = sorted({f"{p}.{f.name}" for p, obj in parts.items() for f in dataclasses.fields(obj)})
+            close = difflib.get_close_matches(key, [k.split(".", 1)[1] for k in known], n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            what = "ambiguous" if owners else "unknown"
+            raise ValueError(f"{what} override {key!r}{hint}; use part.field, e.g. {known[0]}")
+        part_name, name = owners[0], key
+    obj = parts[part_name]
+    if not name_in(obj, name):
+        names = [f.name for f in dataclasses.fields(obj)]
+        close = difflib.get_close_matches(name, names, n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise ValueError(f"unknown field {name!r} of {part_name}{hint}")
+    values = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
+    values[name] = value
+    setattr(cfg, part_name, type(obj)(**values))  # validated by the part's __post_init__
+
+
+def name_in(obj, name: str) -> bool:
+    return any(f.name == name for f in dataclasses.fields(obj))
+
+
+def parse_args(argv: list[str] | None, head: str, description: str = "") -> RecipeConfig:
+    p = argparse.ArgumentParser(description=description or __doc__.splitlines()[0])
+    p.add_argument("--preset", default="default", help=f"one of {', '.join(PRESETS)} (default: default)")
+    p.add_argument("--head", default=head, help=f"action head (default: {head})")
+    p.add_argument("--max-steps", type=int, help="optimizer steps")
+    p.add_argument("--output-dir", help="checkpoints/ and logs/ go here")
+    p.add_argument("--dataset", help="a LeRobot dataset folder or hub id (default: the embedded scripted demos)")
+    p.add_argument("--save-every", type=int, help="checkpoint every N steps")
+    p.add_argument("--seed", type=int, help="data order, training noise and initial weights")
+    p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --output-dir")
+    p.add_argument("--overwrite", action="store_true", help="replace another run's checkpoints in --output-dir")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="any config field, e.g. train.batch_size=4")
+    args = p.parse_args(argv)
+    cfg = preset(args.preset, args.head)
+    flags = {
+        "train.max_steps": args.max_steps, "train.output_dir": args.output_dir, "data.dataset": args.dataset,
+        "train.save_every": args.save_every, "train.seed": args.seed, "policy.seed": args.seed,
+        "train.resume": args.resume or None, "train.overwrite": args.overwrite or None,
+    }  # fmt: skip
+    for key, value in flags.items():
+        if value is not None:
+            apply_override(cfg, key, value)
+    for pair in args.overrides:
+        if "=" not in pair:
+            raise ValueError(f"override {pair!r} is not key=value")
+        key, text = pair.split("=", 1)
+        apply_override(cfg, key, _value(text))
+    return cfg
+
+
+def load_data(cfg: RecipeConfig):
+    """The training set, its statistics, and the policy config completed from the data's dims.
+
+    Returns (ChunkedDataset, stats, PolicyConfig). The embedded default is generated on first use
+    (resumable; the main process generates, the others wait) and reused after.
+    """
+    from accelerate import PartialState
+
+    from vla_adapter.data.chunking import ChunkedDataset
+    from vla_adapter.data.generate import generate
+    from vla_adapter.data.lerobot import ACTION, STATE, LeRobotDataset
+    from vla_adapter.data.stats import compute_stats, save_stats
+
+    data, pol = cfg.data, cfg.policy
+    if data.dataset:
+        root = data.dataset
+        local = Path(root)
+        if not local.exists() and (local.is_absolute() or root.startswith(".") or root.count("/") != 1):
+            raise FileNotFoundError(f"dataset {root!r} not found (give a LeRobot dataset folder or a hub id)")
+    else:
+        root = data.embedded_path()
+        with PartialState().main_process_first():
+            generate(data.suite, data.episodes_per_task, root, tasks=data.tasks, resolution=data.resolution,
+                     seed=pol.seed, progress=PartialState().is_main_process)  # fmt: skip
+    ds = LeRobotDataset(root)
+    state_keys = [STATE] + ([OBJECT_STATE] if data.append_object_state else [])
+    stats, binary = compute_stats(ds, keys=[ACTION, *state_keys])
+    if isinstance(root, Path) and PartialState().is_main_process:
+        save_stats(stats, root)
+    if data.append_object_state:  # one state vector: robot state, then the object state
+        stats[STATE] = {k: stats[STATE][k] + stats[OBJECT_STATE][k] for k in stats[STATE]}
+        del stats[OBJECT_STATE]
+    state_dim = len(stats[STATE]["mean"])
+    action_dim = len(stats[ACTION]["mean"])
+    raw_dims = pol.raw_dims or {ACTION: binary[ACTION]}  # binary dims (a +-1 gripper) stay in robot units
+    policy_cfg = dataclasses.replace(pol, action_dim=action_dim, state_dim=state_dim, raw_dims=raw_dims)
+    chunked = ChunkedDataset(ds, horizon=pol.horizon, image_keys=pol.image_keys, state_keys=state_keys)
+    return chunked, stats, policy_cfg
+
+
+def run(cfg: RecipeConfig) -> Path:
+    """config -> data -> policy -> train; returns the last checkpoint folder."""
+    import torch
+    from accelerate import PartialState
+
+    from vla_adapter.data.chunking import collate
+    from vla_adapter.policy import VLAPolicy
+    from vla_adapter.train import check_processes, prepare_output_dir, train
+
+    # cpu=True where there is no GPU: otherwise a CPU launch of several processes initializes as one.
+    state = PartialState(cpu=not torch.cuda.is_available())
+    check_processes(state.num_processes)  # refuse bad launches and a mixed-up output folder
+    prepare_output_dir(cfg.train, is_main=False)  # before generating or loading anything
+    start = time.perf_counter()
+    dataset, stats, policy_cfg = load_data(cfg)
+    policy = VLAPolicy(policy_cfg, stats=stats)
+    note = " (privileged object state appended to observation.state)" if cfg.data.append_object_state else ""
+    print(f"data: {len(dataset)} frames, action {policy_cfg.action_dim}-d, state {policy_cfg.state_dim}-d{note}")
+    last = train(policy, dataset, cfg.train, collate)
+    print(f"recipe finished in {time.perf_counter() - start:.0f} s")
+    return last
+
+
+def main(head: str, argv: list[str] | None = None, description: str = "") -> int:
+    """Entry point of every recipe: one-line errors, exit status 2 for bad set-ups, 1 for a failed run."""
+    try:
+        cfg = parse_args(argv, head, description)
+        run(cfg)
+    except (ValueError, FileNotFoundError, KeyError, TrainingError) as e:
+        message = e.args[0] if isinstance(e, KeyError) and e.args else e  # KeyError's str() adds quotes
+        print(f"error: {message}", file=sys.stderr)
+        return 1 if isinstance(e, TrainingError) and "non-finite" in str(e) else 2
+    return 0

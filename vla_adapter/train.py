@@ -1,0 +1,383 @@
+"""The trainer, on accelerate: one process or several (DDP; FSDP / DeepSpeed through accelerate configs).
+
+    launch:  accelerate launch recipes/libero_flow_inn.py [--max-steps N] [key=value ...]
+
+Reproducibility is built on one rule: the randomness of a training sample (its flow noise and time) is a
+function of the run's seed and the sample's position in the global data order, and that order is a fixed
+permutation per epoch. A run therefore gives the same result however its global batch is split over
+processes or accumulation steps, and a resumed run continues exactly where the checkpoint stopped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tqdm.auto import tqdm
+
+from vla_adapter import checkpoint as ckpt
+from vla_adapter.policy import VLAPolicy
+
+MIXED_PRECISION = ("auto", "no", "bf16", "fp16")
+TRACKERS = ("tensorboard", "wandb", "none")
+
+
+@dataclass
+class TrainConfig:
+    output_dir: str = "outputs/run"  # checkpoints/ and logs/ go here
+    max_steps: int = 300  # optimizer steps
+    batch_size: int = 8  # samples per process per micro-step
+    grad_accum: int = 1  # micro-steps per optimizer step (global batch = batch_size * grad_accum * processes)
+    weight_decay: float = 0.01  # AdamW weight decay (learning rates come from the policy's parameter groups)
+    betas: tuple[float, float] = (0.9, 0.95)  # AdamW betas
+    warmup_steps: int = 20  # linear warmup, then cosine decay to min_lr_ratio * lr
+    min_lr_ratio: float = 0.1
+    grad_clip: float = 1.0  # max global gradient norm (0 = no clipping)
+    ema_decay: float = 0.0  # EMA of the trainable weights (0 = off); when on, checkpoints' policy/ holds EMA
+    save_every: int = 100  # checkpoint every N optimizer steps (and at the end)
+    keep_last: int = 2  # checkpoints kept
+    log_every: int = 10  # tracker logging period in steps
+    seed: int = 0  # data order, training noise and initial weights
+    mixed_precision: str = "auto"  # 'auto' = bf16 on GPUs that support it, fp32 on CPU
+    tracker: str = "tensorboard"  # 'tensorboard' | 'wandb' (when installed) | 'none'
+    num_workers: int = 0  # DataLoader workers
+    resume: bool = False  # continue from the latest checkpoint in output_dir
+    overwrite: bool = False  # delete another run's checkpoints in output_dir and start over
+
+    def __post_init__(self):
+        for name in ("max_steps", "batch_size", "grad_accum", "save_every", "keep_last", "log_every"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.mixed_precision not in MIXED_PRECISION:
+            raise ValueError(
+                f"TrainConfig.mixed_precision must be one of {MIXED_PRECISION}, got {self.mixed_precision!r}"
+            )
+        if self.tracker not in TRACKERS:
+            raise ValueError(f"TrainConfig.tracker must be one of {TRACKERS}, got {self.tracker!r}")
+        if not 0 <= self.ema_decay < 1:
+            raise ValueError(f"TrainConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
+        if self.resume and self.overwrite:
+            raise ValueError("choose one of --resume and --overwrite")
+        self.betas = tuple(self.betas)
+
+
+class TrainingError(RuntimeError):
+    """A run that cannot start or must stop; the message is one line for the user."""
+
+
+class GlobalOrder:
+    """Sample ``position`` -> dataset index: epoch e = position // n uses a fixed permutation drawn from (seed, e)."""
+
+    def __init__(self, n: int, seed: int):
+        self.n, self.seed, self._perms = n, seed, {}
+
+    def index(self, position: int) -> int:
+        epoch, offset = divmod(position, self.n)
+        if epoch not in self._perms:
+            self._perms = {
+                epoch: torch.randperm(self.n, generator=torch.Generator().manual_seed(self.seed * 7919 + epoch))
+            }
+        return int(self._perms[epoch][offset])
+
+
+def micro_positions(step: int, micro: int, cfg: TrainConfig, rank: int, world: int) -> range:
+    """Global positions of the samples that process ``rank`` uses at micro-step ``micro`` of optimizer ``step``."""
+    start = step * cfg.batch_size * cfg.grad_accum * world + (micro * world + rank) * cfg.batch_size
+    return range(start, start + cfg.batch_size)
+
+
+class RankBatches(torch.utils.data.Sampler):
+    """The dataset indices this process reads, one list per micro-step, from ``start_step`` to the end."""
+
+    def __init__(self, order: GlobalOrder, cfg: TrainConfig, rank: int, world: int, start_step: int):
+        self.order, self.cfg, self.rank, self.world, self.start = order, cfg, rank, world, start_step
+
+    def __len__(self) -> int:
+        return (self.cfg.max_steps - self.start) * self.cfg.grad_accum
+
+    def __iter__(self):
+        for step in range(self.start, self.cfg.max_steps):
+            for micro in range(self.cfg.grad_accum):
+                yield [self.order.index(p) for p in micro_positions(step, micro, self.cfg, self.rank, self.world)]
+
+
+def sample_randomness(head, positions: range, seed: int, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Flow noise (B, H, A) and time (B,) of each sample, a function of (seed, position) only."""
+    noises, times = [], []
+    for p in positions:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed * 1_000_003 + p)
+            noise, t = head.draw_noise_and_time(1)
+        noises.append(noise)
+        times.append(t)
+    return torch.cat(noises).to(device), torch.cat(times).to(device)
+
+
+def lr_lambda(cfg: TrainConfig):
+    def f(step: int) -> float:
+        if step < cfg.warmup_steps:
+            return (step + 1) / cfg.warmup_steps
+        progress = (step - cfg.warmup_steps) / max(1, cfg.max_steps - cfg.warmup_steps)
+        return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+    return f
+
+
+def check_processes(world: int) -> None:
+    """One line, before any heavy work, when the launch asks for more processes than the machine has."""
+    available = torch.cuda.device_count() if torch.cuda.is_available() else (os.cpu_count() or 1)
+    if world > available:
+        what = "GPUs" if torch.cuda.is_available() else "CPU cores"
+        raise TrainingError(f"accelerate asks for {world} processes but this machine has {available} {what}")
+
+
+def prepare_output_dir(cfg: TrainConfig, is_main: bool) -> Path | None:
+    """Refuses to mix runs; returns the checkpoint to resume from (or None). Runs before any training."""
+    root = Path(cfg.output_dir) / "checkpoints"
+    existing = ckpt.checkpoint_dirs(root)
+    if cfg.resume:
+        if not existing:
+            raise TrainingError(f"--resume: no checkpoint in {root}; run without --resume to start")
+        return existing[-1]
+    if existing and not cfg.overwrite:
+        raise TrainingError(
+            f"{cfg.output_dir} holds another run's checkpoints ({existing[-1].name}); pass --resume to continue it "
+            "or --overwrite to start over"
+        )
+    if existing and is_main:
+        shutil.rmtree(root)
+        shutil.rmtree(Path(cfg.output_dir) / "logs", ignore_errors=True)
+    return None
+
+
+def check_resume_compatible(resume_from: Path, policy: VLAPolicy, cfg: TrainConfig, world: int) -> dict:
+    state = ckpt.read_json(resume_from / "state.json")
+    saved = state["policy"]
+    for name in ("action_dim", "state_dim", "horizon", "head"):
+        ours = getattr(policy.config, name)
+        if saved[name] != ours:
+            raise TrainingError(f"{resume_from} was trained with {name}={saved[name]!r} but this run has {ours!r}")
+    global_batch = cfg.batch_size * cfg.grad_accum * world
+    if state["global_batch"] != global_batch:
+        raise TrainingError(f"{resume_from} used global batch {state['global_batch']}, this run {global_batch}")
+    return state
+
+
+def train(policy: VLAPolicy, dataset, cfg: TrainConfig, collate_fn, *, accelerator=None) -> Path:
+    """Trains ``policy`` on ``dataset`` (map-style; items collated by ``collate_fn`` into VLAPolicy batches).
+
+    Returns the last checkpoint's folder. Raises TrainingError (one line) on bad set-ups and non-finite losses.
+    """
+    from accelerate import Accelerator
+    from accelerate.utils import set_seed
+
+    if accelerator is None:
+        mp = cfg.mixed_precision
+        if mp == "auto":
+            mp = "bf16" if torch.cuda.is_available() and torch.cuda.is_bf16_supported() else "no"
+        tracker = None if cfg.tracker == "none" else cfg.tracker
+        accelerator = Accelerator(
+            cpu=not torch.cuda.is_available(),
+            mixed_precision=mp,
+            log_with=tracker,
+            project_dir=str(Path(cfg.output_dir) / "logs"),
+        )
+    world, rank, is_main = accelerator.num_processes, accelerator.process_index, accelerator.is_main_process
+    check_processes(world)
+    if len(dataset) == 0:
+        raise TrainingError("the dataset has no samples")
+    resume_from = prepare_output_dir(cfg, is_main)
+    accelerator.wait_for_everyone()
+    root = Path(cfg.output_dir) / "checkpoints"
+    set_seed(cfg.seed + rank)
+
+    state = check_resume_compatible(resume_from, policy, cfg, world) if resume_from else None
+    groups = policy.get_optim_params()
+    optimizer = torch.optim.AdamW(groups, betas=cfg.betas, weight_decay=cfg.weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(cfg))
+    ema = (
+        {n: p.detach().clone().float() for n, p in policy.named_parameters() if p.requires_grad}
+        if cfg.ema_decay
+        else None
+    )
+    start_step = 0
+    if resume_from is not None:
+        weights = resume_from / ("raw.safetensors" if cfg.ema_decay else "policy/model.safetensors")
+        ckpt.load_into(policy, ckpt.load_tensors(weights))
+        ckpt.load_optimizer(optimizer, resume_from)
+        scheduler.load_state_dict(state["scheduler"])
+        if ema is not None:
+            ema = {k: v.float() for k, v in ckpt.load_tensors(resume_from / "ema.safetensors").items()}
+        rng_file = resume_from / f"rng_rank{rank}.json"
+        if rng_file.is_file():
+            ckpt.set_rng_state(ckpt.read_json(rng_file))
+        start_step = state["step"]
+
+    model, optimizer = accelerator.prepare(policy, optimizer)
+    unwrapped: VLAPolicy = accelerator.unwrap_model(model)
+    order = GlobalOrder(len(dataset), cfg.seed)
+    loader = torch.utils.data.DataLoader(
+        dataset,
+        batch_sampler=RankBatches(order, cfg, rank, world, start_step),
+        collate_fn=collate_fn,
+        num_workers=cfg.num_workers,
+    )
+    global_batch = cfg.batch_size * cfg.grad_accum * world
+    if cfg.tracker != "none":
+        accelerator.init_trackers(
+            "vla_adapter", config=_flat({"train": dataclasses.asdict(cfg), "policy": unwrapped.config.to_dict()})
+        )
+    if is_main:
+        print(
+            f"training {unwrapped.config.head} head: {world} process(es), global batch {global_batch} "
+            f"({cfg.batch_size} x {cfg.grad_accum} accumulation x {world}), steps {start_step} -> {cfg.max_steps}"
+        )
+
+    def save(step: int, last_loss: float) -> Path:
+        tmp = ckpt.tmp_dir(root, step)
+        if is_main:
+            shutil.rmtree(tmp, ignore_errors=True)
+            tmp.mkdir(parents=True)
+        accelerator.wait_for_everyone()
+        ckpt.write_json(tmp / f"rng_rank{rank}.json", ckpt.rng_state())
+        if is_main:
+            if ema is not None:
+                ckpt.save_tensors(ckpt.trainable_state(unwrapped), tmp / "raw.safetensors")
+                ckpt.save_tensors(ema, tmp / "ema.safetensors")
+                with _swapped(unwrapped, ema):
+                    unwrapped.save_pretrained(tmp / "policy")
+            else:
+                unwrapped.save_pretrained(tmp / "policy")
+            ckpt.save_optimizer(optimizer, tmp)
+            ckpt.write_json(
+                tmp / "state.json",
+                {
+                    "step": step,
+                    "samples_seen": step * global_batch,
+                    "global_batch": global_batch,
+                    "world_size": world,
+                    "loss": last_loss,
+                    "scheduler": scheduler.state_dict(),
+                    "train": dataclasses.asdict(cfg),
+                    "policy": unwrapped.config.to_dict(),
+                },
+            )
+        accelerator.wait_for_everyone()
+        final = ckpt.finalize(root, step, cfg.keep_last) if is_main else root / f"{ckpt.PREFIX}{step:06d}"
+        accelerator.wait_for_everyone()
+        return final
+
+    model.train()
+    bar = tqdm(total=cfg.max_steps, initial=start_step, disable=not is_main, desc="train", dynamic_ncols=True)
+    batches = iter(loader)
+    last = latest = resume_from
+    t0, loss_value = time.perf_counter(), float("nan")
+    for step in range(start_step, cfg.max_steps):
+        parts: dict[str, float] = {}
+        for micro in range(cfg.grad_accum):
+            batch = next(batches)
+            noise, t = sample_randomness(
+                unwrapped.head, micro_positions(step, micro, cfg, rank, world), cfg.seed, accelerator.device
+            )
+            sync = micro == cfg.grad_accum - 1
+            with accelerator.no_sync(model) if not sync else _null(), accelerator.autocast():
+                out = model(batch, noise=noise, time=t)
+                loss = out["loss"]
+                finite = accelerator.reduce(torch.isfinite(loss.detach()).float().reshape(1), "min")
+                if finite.item() < 1:
+                    raise TrainingError(
+                        f"non-finite loss ({loss.item()}) at step {step}; stopped without saving. "
+                        f"Last good checkpoint: {latest if latest else 'none'}"
+                    )
+                accelerator.backward(loss / cfg.grad_accum)
+            for k, v in out.items():
+                parts[k] = parts.get(k, 0.0) + v.detach().float().item() / cfg.grad_accum
+        if cfg.grad_clip > 0:
+            parts["grad_norm"] = float(accelerator.clip_grad_norm_(model.parameters(), cfg.grad_clip))
+        optimizer.step()
+        scheduler.step()
+        optimizer.zero_grad(set_to_none=True)
+        if ema is not None:
+            _ema_update(ema, unwrapped, cfg.ema_decay)
+        loss_value = accelerator.reduce(torch.tensor([parts["loss"]], device=accelerator.device), "mean").item()
+        done = step + 1
+        rate = (done - start_step) / (time.perf_counter() - t0)
+        lr = scheduler.get_last_lr()[-1]
+        bar.set_postfix(loss=f"{loss_value:.4f}", lr=f"{lr:.2e}", steps_per_s=f"{rate:.2f}")
+        bar.update(1)
+        if cfg.tracker != "none" and (done % cfg.log_every == 0 or done == cfg.max_steps):
+            accelerator.log(
+                {
+                    **{f"train/{k}": v for k, v in parts.items()},
+                    "train/loss": loss_value,
+                    "train/lr": lr,
+                    "train/global_batch": global_batch,
+                },
+                step=done,
+            )
+        if done % cfg.save_every == 0 or done == cfg.max_steps:
+            latest = last = save(done, loss_value)
+    bar.close()
+    if cfg.tracker != "none":
+        accelerator.end_training()
+    if last is None:  # resumed a finished run
+        last = resume_from
+    if is_main:
+        print(f"final loss {loss_value:.4f}; checkpoint: {last / 'policy'}; logs: {Path(cfg.output_dir) / 'logs'}")
+    return last
+
+
+class _null:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+class _swapped:
+    """Temporarily puts the EMA weights into the model (for saving)."""
+
+    def __init__(self, model, weights: dict[str, torch.Tensor]):
+        self.model, self.weights, self.backup = model, weights, {}
+
+    def __enter__(self):
+        params = dict(self.model.named_parameters())
+        with torch.no_grad():
+            for name, value in self.weights.items():
+                self.backup[name] = params[name].detach().clone()
+                params[name].copy_(value)
+
+    def __exit__(self, *exc):
+        params = dict(self.model.named_parameters())
+        with torch.no_grad():
+            for name, value in self.backup.items():
+                params[name].copy_(value)
+        return False
+
+
+@torch.no_grad()
+def _ema_update(ema: dict[str, torch.Tensor], model, decay: float) -> None:
+    for name, p in model.named_parameters():
+        if name in ema:
+            ema[name].mul_(decay).add_(p.detach().float(), alpha=1 - decay)
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    """Nested config -> flat {a.b: scalar} for trackers (lists and dicts become strings)."""
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict) and v and all(isinstance(x, str) for x in v):
+            out.update(_flat(v, key + "."))
+        elif isinstance(v, (int, float, str, bool)):
+            out[key] = v
+        else:
+            out[key] = str(v)
+    return out
