@@ -25,7 +25,7 @@ $(STAMP): pyproject.toml
 # The main job: fine-tune the tiny offline Qwen3-VL + flow/INN head on scripted libero_object demos
 # (generated on first use into .cache/datasets, reused after). ARGS passes flags and key=value overrides.
 demo: install
-	$(VENV)/bin/accelerate launch --num_processes 1 --cpu recipes/libero_flow_inn.py $(ARGS)
+	$(VENV)/bin/accelerate launch recipes/libero_flow_inn.py $(ARGS)
 
 # The full suite (what CI runs).
 test: install
