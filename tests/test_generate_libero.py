@@ -45,3 +45,37 @@ def test_libero_object_generate_and_read_back(tmp_path):
     assert batch["action"].shape == (2, 8, 7) and batch["action_is_pad"][1, 1:].all()
     meta = json.loads((out / "meta/generation.json").read_text())
     assert meta["total_frames"] == len(ds) and meta["time_s"] > 0
+
+
+def test_libero_workers_bounded_by_cores_tasks_and_memory(monkeypatch):
+    from vla_adapter.data import generate as gen_mod
+
+    monkeypatch.setattr(gen_mod.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    assert gen_mod._libero_workers(10, 2, 64) == 2
+    assert gen_mod._libero_workers(1, 2, 64) == 1  # one task: no worker process at all
+    assert gen_mod._libero_workers(10, 50, 256) == 1  # finished tasks wait in memory: stay under ~2 GB
+
+
+@pytest.mark.slow
+def test_libero_env_reused_across_episodes_matches_a_fresh_one():
+    """The env is built with hard_reset=False and reused: an episode must not depend on the one before it."""
+    from vla_adapter.envs.libero import LiberoEnv
+    from vla_adapter.envs.libero_expert import LiberoObjectExpert
+
+    def run(env, init_index, steps=25):
+        expert = LiberoObjectExpert()
+        env.reset(init_index)
+        expert.reset(env)
+        for _ in range(steps):
+            env.step(expert.act(env))
+        return env.env.get_sim_state()
+
+    env = LiberoEnv("libero_object", 3, resolution=None)
+    try:
+        first = run(env, 0)
+        run(env, 1)
+        again = run(env, 0)
+    finally:
+        env.close()
+    # the sim itself repeats to ~1e-13 (also with LIBERO's hard resets); no leak from the previous episode
+    np.testing.assert_allclose(again, first, atol=1e-8)

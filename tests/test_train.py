@@ -130,3 +130,17 @@ def test_two_processes_match_one_process_with_the_same_global_batch(tmp_path):
     # Adam turns float-order differences of near-zero gradients into differences of up to ~lr per step; a
     # different batch moves weights by > 1e-3 here (see the accumulation test).
     assert worst < 3e-4, f"two processes differ from one by {worst}"
+
+
+@pytest.mark.slow
+def test_a_bad_loss_on_one_process_stops_every_process(tmp_path):
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "ACCELERATE_USE_CPU": "1"}
+    accelerate = str(Path(sys.executable).parent / "accelerate")
+    out = subprocess.run(
+        [accelerate, "launch", "--multi_gpu", "--num_processes", "2", "--main_process_port", "29521", SCRIPT,
+         str(tmp_path), "max_steps=4", "batch_size=4", "save_every=1", "finetune=frozen", "poison=5"],
+        env=env, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert out.returncode != 0 and "non-finite loss" in out.stderr
+    for step_dir in (tmp_path / "checkpoints").glob("step-*"):  # whatever was saved before is intact
+        assert all(torch.isfinite(v).all() for v in weights(step_dir).values())

@@ -94,4 +94,4 @@ def _parse(value: str):
 if __name__ == "__main__":
     out, *pairs = sys.argv[1:]
     kw = {k: _parse(v) for k, v in (p.split("=", 1) for p in pairs)}
-    run(out, kw, finetune=kw.pop("finetune", "full"))
+    run(out, kw, finetune=kw.pop("finetune", "full"), poison=kw.pop("poison", None))

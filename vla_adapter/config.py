@@ -39,7 +39,7 @@ class PolicyConfig:
     head_lr: float = 1e-4  # learning rate of the head's parameter group (get_optim_params)
     backbone_lr: float = 1e-5  # learning rate of the backbone's trainable parameters (full weights or adapters)
     gradient_checkpointing: bool = False  # recompute backbone activations in backward (train mode, lora / full)
-    dtype: str = "auto"  # backbone weights: 'auto' = bfloat16 on a CUDA device that supports it, else float32
+    dtype: str = "auto"  # backbone weights: 'auto' = bf16 on a CUDA GPU that has it unless fully fine-tuned; fp32
     attn_implementation: str | None = None  # e.g. 'sdpa' | 'eager' | 'flash_attention_2'; None = transformers' default
     normalization: dict = field(
         default_factory=lambda: {"observation.state": "mean_std", "action": "mean_std"}
@@ -78,12 +78,17 @@ class PolicyConfig:
                 raise ValueError(f"PolicyConfig.normalization[{key!r}] must be one of {NORM_MODES}, got {mode!r}")
 
     def torch_dtype(self):
-        """The backbone's torch dtype, with 'auto' resolved on this machine."""
+        """The backbone's torch dtype, with 'auto' resolved on this machine.
+
+        IMPORTANT: 'auto' stores weights in bfloat16 only where they are not trained (frozen, or the LoRA
+        base: peft keeps adapters in float32). Fully fine-tuned weights stay float32 and the trainer computes
+        in bf16 under autocast; AdamW on bf16 weights would drop updates smaller than their bf16 spacing.
+        """
         import torch
 
         if self.dtype == "auto":
             cuda_bf16 = torch.cuda.is_available() and torch.cuda.is_bf16_supported()
-            return torch.bfloat16 if cuda_bf16 else torch.float32
+            return torch.bfloat16 if cuda_bf16 and self.finetune != "full" else torch.float32
         return getattr(torch, self.dtype)
 
     def to_dict(self) -> dict:

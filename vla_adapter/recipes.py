@@ -33,8 +33,10 @@ class DataConfig:
     dataset: str = ""  # a LeRobot dataset folder or hub id; "" = the embedded default (generated on first use)
     suite: str = "libero_object"  # embedded default: what to generate ('libero_object' | 'metaworld:<task>,...')
     tasks: list[int] | None = None  # embedded default: task ids (None = every task of the suite)
-    episodes_per_task: int = 3  # embedded default: successful scripted episodes per task
+    episodes_per_task: int = 2  # embedded default: successful scripted episodes per task
     resolution: int = 64  # embedded default: camera images are resolution² (Meta-World: 0 = no camera)
+    fast_render: bool = True  # embedded default: render without MSAA/shadows/reflections (~2x faster, pixels differ
+    # slightly; the evaluator must render the same way)
     cache_dir: str = ".cache/datasets"  # embedded default: where generated data live (relative = the project's)
     append_object_state: bool = False  # append the privileged object state to observation.state (see README)
 
@@ -49,7 +51,9 @@ class DataConfig:
         root = Path(self.cache_dir)
         root = root if root.is_absolute() else PROJECT_ROOT / root
         tasks = "all" if self.tasks is None else "-".join(map(str, self.tasks))
+        render = "_fast" if self.fast_render else ""
         name = f"{self.suite.replace(':', '_').replace(',', '+')}_t{tasks}_e{self.episodes_per_task}_r{self.resolution}"
+        name += render
         return root / name
 
 
@@ -155,6 +159,9 @@ def apply_override(cfg: RecipeConfig, key: str, value) -> None:
         hint = f" (did you mean {close[0]!r}?)" if close else ""
         raise ValueError(f"unknown field {name!r} of {part_name}{hint}")
     values = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
+    field_type = next(f.type for f in dataclasses.fields(obj) if f.name == name)
+    if field_type == "str" and not isinstance(value, str):  # e.g. output_dir=2024 stays a path, not a number
+        value = json.dumps(value)
     values[name] = value
     setattr(cfg, part_name, type(obj)(**values))  # validated by the part's __post_init__
 
@@ -216,7 +223,7 @@ def load_data(cfg: RecipeConfig):
         root = data.embedded_path()
         with PartialState().main_process_first():
             generate(data.suite, data.episodes_per_task, root, tasks=data.tasks, resolution=data.resolution,
-                     seed=pol.seed, progress=PartialState().is_main_process)  # fmt: skip
+                     seed=pol.seed, fast_render=data.fast_render, progress=PartialState().is_main_process)  # fmt: skip
     ds = LeRobotDataset(root)
     state_keys = [STATE] + ([OBJECT_STATE] if data.append_object_state else [])
     stats, binary = compute_stats(ds, keys=[ACTION, *state_keys])
@@ -239,13 +246,17 @@ def run(cfg: RecipeConfig) -> Path:
     from accelerate import PartialState
 
     from vla_adapter.data.chunking import collate
+    from vla_adapter.heads import head_config
     from vla_adapter.policy import VLAPolicy
     from vla_adapter.train import check_processes, prepare_output_dir, train
 
     # cpu=True where there is no GPU: otherwise a CPU launch of several processes initializes as one.
     state = PartialState(cpu=not torch.cuda.is_available())
-    check_processes(state.num_processes)  # refuse bad launches and a mixed-up output folder
-    prepare_output_dir(cfg.train, is_main=False)  # before generating or loading anything
+    check_processes(state.num_processes)  # refuse bad launches, bad head options and a mixed-up output folder
+    pol = cfg.policy  # (dims and feature width are placeholders here: the data and backbone set them later)
+    head_config(pol.head, action_dim=pol.action_dim, horizon=pol.horizon, feature_dim=64, state_dim=pol.state_dim,
+                num_taps=len(pol.layers), **pol.head_options)  # fmt: skip
+    prepare_output_dir(cfg.train, is_main=False)  # all before generating or loading anything
     start = time.perf_counter()
     dataset, stats, policy_cfg = load_data(cfg)
     policy = VLAPolicy(policy_cfg, stats=stats)

@@ -24,7 +24,7 @@ from tqdm.auto import tqdm
 from vla_adapter import checkpoint as ckpt
 from vla_adapter.policy import VLAPolicy
 
-MIXED_PRECISION = ("auto", "no", "bf16", "fp16")
+MIXED_PRECISION = ("auto", "no", "bf16")  # no fp16: its loss scaler would need saving for exact resumes
 TRACKERS = ("tensorboard", "wandb", "none")
 
 
@@ -111,8 +111,8 @@ def sample_randomness(head, positions: range, seed: int, device) -> tuple[torch.
     """Flow noise (B, H, A) and time (B,) of each sample, a function of (seed, position) only."""
     noises, times = [], []
     for p in positions:
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed * 1_000_003 + p)
+        with torch.random.fork_rng(devices=[]):  # only the CPU generator is touched, and restored after
+            torch.default_generator.manual_seed((seed * 0x9E3779B97F4A7C15 + p) % 2**63)  # no collisions in range
             noise, t = head.draw_noise_and_time(1)
         noises.append(noise)
         times.append(t)
@@ -166,6 +166,11 @@ def check_resume_compatible(resume_from: Path, policy: VLAPolicy, cfg: TrainConf
     global_batch = cfg.batch_size * cfg.grad_accum * world
     if state["global_batch"] != global_batch:
         raise TrainingError(f"{resume_from} used global batch {state['global_batch']}, this run {global_batch}")
+    if bool(state["train"]["ema_decay"]) != bool(cfg.ema_decay):
+        raise TrainingError(
+            f"{resume_from} was trained with ema_decay={state['train']['ema_decay']}; resume with EMA "
+            f"{'on' if state['train']['ema_decay'] else 'off'} as well"
+        )
     return state
 
 
@@ -175,7 +180,7 @@ def train(policy: VLAPolicy, dataset, cfg: TrainConfig, collate_fn, *, accelerat
     Returns the last checkpoint's folder. Raises TrainingError (one line) on bad set-ups and non-finite losses.
     """
     from accelerate import Accelerator
-    from accelerate.utils import set_seed
+    from accelerate.utils import DistributedDataParallelKwargs, set_seed
 
     if accelerator is None:
         mp = cfg.mixed_precision
@@ -187,6 +192,9 @@ def train(policy: VLAPolicy, dataset, cfg: TrainConfig, collate_fn, *, accelerat
             mixed_precision=mp,
             log_with=tracker,
             project_dir=str(Path(cfg.output_dir) / "logs"),
+            # A trained backbone has parameters off the loss path (an untied LM head, layers past the deepest
+            # tap): DDP must not wait for their gradients.
+            kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=policy.config.finetune != "frozen")],
         )
     world, rank, is_main = accelerator.num_processes, accelerator.process_index, accelerator.is_main_process
     check_processes(world)
@@ -198,6 +206,8 @@ def train(policy: VLAPolicy, dataset, cfg: TrainConfig, collate_fn, *, accelerat
     set_seed(cfg.seed + rank)
 
     state = check_resume_compatible(resume_from, policy, cfg, world) if resume_from else None
+    if cfg.ema_decay and accelerator.distributed_type.value in ("FSDP", "DEEPSPEED"):
+        raise TrainingError("train.ema_decay is supported with DDP and one process, not with FSDP or DeepSpeed")
     groups = policy.get_optim_params()
     optimizer = torch.optim.AdamW(groups, betas=cfg.betas, weight_decay=cfg.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(cfg))
@@ -220,6 +230,7 @@ def train(policy: VLAPolicy, dataset, cfg: TrainConfig, collate_fn, *, accelerat
         start_step = state["step"]
 
     model, optimizer = accelerator.prepare(policy, optimizer)
+    data_rng = torch.Generator().manual_seed(cfg.seed)  # the loader's own: iter() draws nothing from the global RNG
     unwrapped: VLAPolicy = accelerator.unwrap_model(model)
     order = GlobalOrder(len(dataset), cfg.seed)
     loader = torch.utils.data.DataLoader(
@@ -227,6 +238,7 @@ def train(policy: VLAPolicy, dataset, cfg: TrainConfig, collate_fn, *, accelerat
         batch_sampler=RankBatches(order, cfg, rank, world, start_step),
         collate_fn=collate_fn,
         num_workers=cfg.num_workers,
+        generator=data_rng,
     )
     global_batch = cfg.batch_size * cfg.grad_accum * world
     if cfg.tracker != "none":
@@ -289,8 +301,9 @@ def train(policy: VLAPolicy, dataset, cfg: TrainConfig, collate_fn, *, accelerat
             with accelerator.no_sync(model) if not sync else _null(), accelerator.autocast():
                 out = model(batch, noise=noise, time=t)
                 loss = out["loss"]
-                finite = accelerator.reduce(torch.isfinite(loss.detach()).float().reshape(1), "min")
-                if finite.item() < 1:
+                # every rank learns if any rank's loss is bad ("sum": accelerate's reduce knows sum, mean, max)
+                bad = accelerator.reduce((~torch.isfinite(loss.detach())).float().reshape(1), "sum")
+                if bad.item() > 0:
                     raise TrainingError(
                         f"non-finite loss ({loss.item()}) at step {step}; stopped without saving. "
                         f"Last good checkpoint: {latest if latest else 'none'}"
@@ -299,7 +312,14 @@ def train(policy: VLAPolicy, dataset, cfg: TrainConfig, collate_fn, *, accelerat
             for k, v in out.items():
                 parts[k] = parts.get(k, 0.0) + v.detach().float().item() / cfg.grad_accum
         if cfg.grad_clip > 0:
-            parts["grad_norm"] = float(accelerator.clip_grad_norm_(model.parameters(), cfg.grad_clip))
+            norm = accelerator.clip_grad_norm_(model.parameters(), cfg.grad_clip)  # None under DeepSpeed
+            if norm is not None:
+                parts["grad_norm"] = float(norm)  # the same on every rank (gradients are synchronized)
+                if not math.isfinite(parts["grad_norm"]):
+                    raise TrainingError(
+                        f"non-finite gradient norm at step {step}; stopped without saving. "
+                        f"Last good checkpoint: {latest if latest else 'none'}"
+                    )
         optimizer.step()
         scheduler.step()
         optimizer.zero_grad(set_to_none=True)

@@ -19,12 +19,20 @@ and frames, and the generation time. A rerun with the same arguments continues w
 one stopped (episodes are written atomically, see ``writer.py``). ``fast_render`` turns off MSAA and
 shadows (and LIBERO's reflections): ~2-3x faster on software GL, slightly different pixels; for tests and
 CPU benchmarks, not for datasets meant to match the published ones.
+
+LIBERO tasks run in worker processes, one per core (rendering on software GL is single-threaded), one
+task per worker with one env for all its attempts; episodes are still written by this process in task
+order, so the dataset is the one a single process writes. ``time_s`` in generation.json is per task (their
+sum is more than the wall time with several workers). A run interrupted mid-task redoes that task's
+attempts that were not written yet.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import time
+from itertools import islice
 from pathlib import Path
 
 import numpy as np
@@ -131,6 +139,54 @@ def rollout_metaworld(env, episode: int, noise: float, noise_seed: int = 0, reco
     return (_stack(frames) if record and frames else None), success, steps
 
 
+def _libero_attempts(
+    suite: str,
+    task: int,
+    resolution: int,
+    fast_render: bool,
+    seed: int,
+    first_attempt: int,
+    need: int,
+    max_attempts: int,
+):
+    """Expert attempts on one LIBERO task, one env for all of them: yields (meta, frames or None, success, s)."""
+    from vla_adapter.envs.libero import LiberoEnv
+    from vla_adapter.envs.libero_expert import LiberoObjectExpert
+
+    t0 = time.perf_counter()  # the first attempt's time includes building the env, as before
+    env, expert = LiberoEnv(suite, task, resolution, fast_render=fast_render), LiberoObjectExpert()
+    try:
+        attempt, kept = first_attempt, 0
+        while kept < need and attempt < max_attempts:
+            init_index = (seed + attempt) % len(env.task.init_states)
+            frames, success, _ = rollout_libero(env, expert, init_index)
+            meta = {"task_id": task, "attempt": attempt, "init_state_index": init_index}
+            yield meta, (frames if success else None), success, time.perf_counter() - t0
+            t0 = time.perf_counter()
+            attempt, kept = attempt + 1, kept + int(success)
+    finally:
+        env.close()
+
+
+def _libero_task_job(*args) -> list:
+    """One task in a worker process: all its attempts at once (successful episodes' frames included)."""
+    return list(_libero_attempts(*args))
+
+
+def _libero_workers(n_tasks: int, episodes: int, resolution: int) -> int:
+    """Worker processes for LIBERO generation: rendering is single-threaded on software GL, so one per core.
+    Finished tasks wait in memory until written in task order: keep that under ~2 GB (two cameras, PNG-free)."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:
+        cores = os.cpu_count() or 1
+    workers = min(cores, n_tasks)
+    per_task = episodes * 300 * 2 * resolution * resolution * 3  # bytes, at most ~300 stored frames an episode
+    while workers > 1 and (workers + 1) * per_task > 2e9:
+        workers -= 1
+    return max(workers, 1)
+
+
 def generate(
     suite: str,
     episodes_per_task: int,
@@ -181,50 +237,76 @@ def generate(
         total=len(task_list) * episodes_per_task, initial=sum(min(len(v), episodes_per_task) for v in kept.values()),
         desc=f"generate {suite}", unit="ep", disable=not progress,
     )  # fmt: skip
+
+    def record(task, meta: dict, frames: dict | None, success: bool, dt: float) -> None:
+        key, rec = str(task), per_task[str(task)]
+        if success:
+            writer.add_episode(frames, rec["instruction"], extra={**meta, "success": True})
+            kept[key].append(meta)
+            bar.update(1)
+        rec["attempts"] = meta["attempt"] + 1
+        rec["successes"] += int(success)
+        rec["success_rate"] = rec["successes"] / rec["attempts"]
+        rec["kept_episodes"] = len(kept[key])
+        rec["kept_frames"] = sum(e["length"] for e in writer.episode_meta() if str(e["task_id"]) == key)
+        rec["time_s"] = round(rec["time_s"] + dt, 2)
+        gen["total_episodes"], gen["total_frames"] = writer.num_episodes, writer.info["total_frames"]
+        gen["time_s"] = round(sum(r["time_s"] for r in per_task.values()), 2)
+        atomic_write_text(gen_path, json.dumps(gen, indent=2))
+        bar.set_postfix(task=key, success=f"{rec['successes']}/{rec['attempts']}")
+
+    pending = []
     for task in task_list:
-        key = str(task)
-        rec = per_task.setdefault(key, {"attempts": 0, "successes": 0, "time_s": 0.0})
-        if len(kept[key]) >= episodes_per_task or rec["attempts"] >= max_attempts:
-            continue
-        t0 = time.perf_counter()
-        if kind == "libero":
-            from vla_adapter.envs.libero import LiberoEnv
-            from vla_adapter.envs.libero_expert import LiberoObjectExpert
+        rec = per_task.setdefault(str(task), {"attempts": 0, "successes": 0, "time_s": 0.0})
+        if len(kept[str(task)]) < episodes_per_task and rec["attempts"] < max_attempts:
+            pending.append(task)
+    if kind == "libero":
+        from vla_adapter.envs.libero import get_task
 
-            env, expert = LiberoEnv(suite, task, resolution, fast_render=fast_render), LiberoObjectExpert()
-            rec["instruction"] = env.task.instruction
-        else:
-            from vla_adapter.envs.metaworld import MetaWorldEnv, instruction
+        def job(task) -> tuple:
+            rec = per_task[str(task)]
+            rec["instruction"] = get_task(suite, task).instruction
+            need = episodes_per_task - len(kept[str(task)])
+            return suite, task, resolution, fast_render, seed, rec["attempts"], need, max_attempts
 
+        workers = _libero_workers(len(pending), episodes_per_task, resolution)
+        if workers == 1:
+            for task in pending:
+                for result in _libero_attempts(*job(task)):
+                    record(task, *result)
+        else:  # one task per worker process; episodes are written in task order, as by one process
+            from collections import deque
+            from concurrent.futures import ProcessPoolExecutor
+            from multiprocessing import get_context
+
+            todo = iter(pending)
+            with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+                running = deque((t, pool.submit(_libero_task_job, *job(t))) for t in list(islice(todo, workers)))
+                while running:
+                    task, future = running.popleft()
+                    results = future.result()
+                    nxt = next(todo, None)
+                    if nxt is not None:
+                        running.append((nxt, pool.submit(_libero_task_job, *job(nxt))))
+                    for result in results:
+                        record(task, *result)
+    else:
+        from vla_adapter.envs.metaworld import MetaWorldEnv, instruction
+
+        for task in pending:
+            rec = per_task[str(task)]
+            t0 = time.perf_counter()
             env = MetaWorldEnv(task, seed=seed, resolution=resolution or None, fast_render=fast_render)
             rec["instruction"] = instruction(task)
-        while len(kept[key]) < episodes_per_task and rec["attempts"] < max_attempts:
-            attempt = rec["attempts"]
-            if kind == "libero":
-                init_index = (seed + attempt) % len(env.task.init_states)
-                frames, success, steps = rollout_libero(env, expert, init_index)
-                meta = {"task_id": task, "attempt": attempt, "init_state_index": init_index}
-            else:
+            while len(kept[str(task)]) < episodes_per_task and rec["attempts"] < max_attempts:
+                attempt = rec["attempts"]
                 # per attempt, so a resumed run draws what an uninterrupted one would
                 noise_seed = seed * 100_003 + attempt
-                frames, success, steps = rollout_metaworld(env, attempt, noise, noise_seed)
+                frames, success, _ = rollout_metaworld(env, attempt, noise, noise_seed)
                 meta = {"task_id": task, "attempt": attempt, "variation": attempt % 50, "noise_seed": noise_seed}
-            if success:
-                writer.add_episode(frames, rec["instruction"], extra={**meta, "success": True})
-                kept[key].append(meta)
-                bar.update(1)
-            rec["attempts"] = attempt + 1
-            rec["successes"] += int(success)
-            rec["success_rate"] = rec["successes"] / rec["attempts"]
-            rec["kept_episodes"] = len(kept[key])
-            rec["kept_frames"] = sum(e["length"] for e in writer.episode_meta() if str(e["task_id"]) == key)
-            rec["time_s"] = round(rec["time_s"] + time.perf_counter() - t0, 2)
-            t0 = time.perf_counter()
-            gen["total_episodes"], gen["total_frames"] = writer.num_episodes, writer.info["total_frames"]
-            gen["time_s"] = round(sum(r["time_s"] for r in per_task.values()), 2)
-            atomic_write_text(gen_path, json.dumps(gen, indent=2))
-            bar.set_postfix(task=key, success=f"{rec['successes']}/{rec['attempts']}")
-        env.close()
+                record(task, meta, frames, success, time.perf_counter() - t0)
+                t0 = time.perf_counter()
+            env.close()
     bar.close()
     if writer.num_episodes:  # the normalization statistics next to the data (meta/normalization_stats.json)
         from vla_adapter.data.lerobot import LeRobotDataset

@@ -130,34 +130,42 @@ class LiberoEnv:
         self.task = get_task(suite, task_id)
         self.resolution = resolution
         self.max_steps = SUITE_MAX_STEPS[suite]
-        from libero.libero.envs.env_wrapper import ControlEnv, OffScreenRenderEnv
+        from libero.libero.envs.env_wrapper import ControlEnv
 
-        if resolution is None:
-            self.env = ControlEnv(
-                bddl_file_name=self.task.bddl_file, has_offscreen_renderer=False, use_camera_obs=False
-            )
-        else:
-            self.env = OffScreenRenderEnv(
-                bddl_file_name=self.task.bddl_file, camera_heights=resolution, camera_widths=resolution
-            )
+        # IMPORTANT: hard_reset=False. LIBERO's default rebuilds the model, the sim and the render context
+        # (~150 MB of textures) at every reset(): ~5 s of a ~6 s reset. set_init_state replaces the sim state
+        # anyway and every rebuild gives the same model (qpos0, body poses, masses, invweight0 compared): a
+        # rollout after a soft reset differs from one after a hard reset by ~1e-13, as much as two hard-reset
+        # rollouts differ from each other (test_libero_env_reused_across_episodes_matches_a_fresh_one).
+        # No camera observables either: robosuite would render both cameras at every sim step, also during
+        # set_init_state and the settling steps; observation() renders the two stored views itself.
+        self.env = ControlEnv(
+            bddl_file_name=self.task.bddl_file, has_offscreen_renderer=False, use_camera_obs=False, hard_reset=False
+        )
         self.raw_obs: dict = {}
-        if fast_render and resolution is not None:
-            self._fast_render()
+        if resolution is not None:
+            self._make_renderer(fast_render)
 
-    def _fast_render(self) -> None:
-        # LIBERO's hard_reset rebuilds the sim (and its render context) at every reset(): change each new
-        # model right after it is built, before the context that reads these settings is made.
-        inner = self.env.env
-        build = inner._initialize_sim
+    def _make_renderer(self, fast_render: bool) -> None:
+        from robosuite.macros import IMAGE_CONVENTION
+        from robosuite.utils.binding_utils import MjRenderContextOffscreen
+        from robosuite.utils.mjcf_utils import IMAGE_CONVENTION_MAPPING
 
-        def initialize_sim(xml_string=None):
-            build(xml_string)
-            model = inner.sim.model._model
+        sim = self.env.env.sim
+        if fast_render:  # before the render context is made: it reads offsamples when it is created
+            model = sim.model._model
             model.vis.quality.offsamples = 0
             model.mat_reflectance[:] = 0
             model.light_castshadow[:] = 0
+        ctx = MjRenderContextOffscreen(sim, device_id=-1)  # what OffScreenRenderEnv builds, with its defaults
+        ctx.vopt.geomgroup[0] = 0  # render_collision_mesh=False
+        ctx.vopt.geomgroup[1] = 1  # render_visual_mesh=True
+        self._convention = IMAGE_CONVENTION_MAPPING[IMAGE_CONVENTION]
 
-        inner._initialize_sim = initialize_sim
+    def render(self, camera: str) -> np.ndarray:
+        """One camera's raw image (H, W, 3) uint8, exactly robosuite's camera observable ``<camera>_image``."""
+        r = self.resolution
+        return self.env.env.sim.render(camera_name=camera, width=r, height=r)[:: self._convention]
 
     def reset(self, init_index: int) -> dict:
         """Benchmark init state ``init_index`` (cycled), then the 10 no-op settling steps."""
@@ -180,7 +188,7 @@ class LiberoEnv:
         obs = {STATE_KEY: state.astype(np.float32), "task": self.task.instruction}
         if self.resolution is not None:
             for key, cam in CAMERAS.items():
-                obs[key] = rotate_180(o[f"{cam}_image"])
+                obs[key] = rotate_180(self.render(cam))
         return obs
 
     def object_names(self) -> list[str]:

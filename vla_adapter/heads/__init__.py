@@ -1,7 +1,15 @@
 """Action heads, registered by name: ``make_head("pi" | "groot" | "flow_inn", ...)``."""
 
 from vla_adapter.heads import flow_inn, groot, pi  # noqa: F401  (registers the heads)
-from vla_adapter.heads.base import HEADS, ActionHead, BackboneFeatures, HeadConfig, make_head, register_head
+from vla_adapter.heads.base import (
+    HEADS,
+    ActionHead,
+    BackboneFeatures,
+    HeadConfig,
+    head_config,
+    make_head,
+    register_head,
+)
 from vla_adapter.heads.flow import FlowHeadConfig, FlowMatchingHead
 from vla_adapter.heads.flow_inn import FlowINNHead, FlowINNHeadConfig
 from vla_adapter.heads.groot import GrootHead, GrootHeadConfig
@@ -22,6 +30,7 @@ __all__ = [
     "HeadConfig",
     "PiHead",
     "PiHeadConfig",
+    "head_config",
     "make_head",
     "register_head",
 ]

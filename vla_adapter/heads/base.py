@@ -140,19 +140,23 @@ def register_head(name: str):
 
 def make_head(name: str, *, action_dim: int, horizon: int, feature_dim: int, state_dim: int = 0, **options):
     """Build a registered head: ``make_head("flow_inn", action_dim=7, horizon=8, feature_dim=128)``."""
+    config = head_config(name, action_dim=action_dim, horizon=horizon, feature_dim=feature_dim, state_dim=state_dim,
+                         **options)  # fmt: skip
+    return HEADS[name](config)
+
+
+def head_config(name: str, **fields) -> HeadConfig:
+    """The validated config of a registered head (cheap: use it to check options before heavy work)."""
     if name not in HEADS:
         close = difflib.get_close_matches(name, list(HEADS), n=1)
         hint = f" (did you mean {close[0]!r}?)" if close else ""
         raise ValueError(f"unknown head {name!r}{hint}; known heads: {', '.join(sorted(HEADS))}")
     cls = HEADS[name]
-    fields = {f.name for f in dataclasses.fields(cls.config_class)}
-    unknown = sorted(set(options) - fields)
+    known = {f.name for f in dataclasses.fields(cls.config_class)}
+    unknown = sorted(set(fields) - known)
     if unknown:
-        raise ValueError(f"unknown option(s) {unknown} for head {name!r}; options: {sorted(fields)}")
-    config = cls.config_class(
-        action_dim=action_dim, horizon=horizon, feature_dim=feature_dim, state_dim=state_dim, **options
-    )
-    return cls(config)
+        raise ValueError(f"unknown option(s) {unknown} for head {name!r}; options: {sorted(known)}")
+    return cls.config_class(**fields)
 
 
 def expand_action_mask(action_mask: torch.Tensor | None, actions: torch.Tensor) -> torch.Tensor:

@@ -199,7 +199,7 @@ class FlowMatchingHead(ActionHead):
         elif tuple(noise.shape) != shape:
             raise ValueError(f"noise must be (B, H, A) = {shape}, got {tuple(noise.shape)}")
         else:
-            x0 = noise.to(features.hidden.dtype)
+            x0 = noise.to(features.hidden)  # the features' device and dtype
         ctx = self.encode(features, state)  # once per call, whatever num_steps is
         x1 = euler_integrate(lambda x, t: self.velocity(x, t, ctx), x0, num_steps)
         return self.finish(x1, ctx)

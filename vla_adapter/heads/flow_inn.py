@@ -103,7 +103,10 @@ class FlowINNHead(FlowMatchingHead):
 
     def loss_terms(self, flow_loss, *, x_t, t, v, x1, mask, ctx):
         cond = ctx["adapter_cond"]
-        x_pre, y_sphere = self.adapt(one_step_estimate(x_t, v, t), cond)
+        # padded entries of the estimate are untrained: give the INN the (zeroed) target there, so they cannot
+        # move the sphere projection of the real entries
+        x_hat = torch.where(mask > 0, one_step_estimate(x_t, v, t), x1)  # (B, H, A)
+        x_pre, y_sphere = self.adapt(x_hat, cond)
         recon = masked_mse(x_pre, x1, mask)
         y1 = self.inn(x1.reshape(x1.shape[0], -1), cond)  # (B, H*A)
         full = (mask.flatten(1).min(dim=1).values > 0).to(y1.dtype)[:, None].expand_as(y1)  # chunks without padding

@@ -9,6 +9,7 @@ sinusoidal embedding, and an MLP decodes the action tokens. 4 Euler steps by def
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -88,7 +89,8 @@ class GrootDiT(VelocityNet):
     def forward(self, x_t, t, ctx):
         cfg = self.cfg
         buckets = torch.floor(t * cfg.num_time_buckets).clamp(max=cfg.num_time_buckets - 1)  # (B,)
-        temb = sinusoidal_embedding(buckets, cfg.width, 1.0, 10_000.0).to(x_t.dtype)  # (B, W)
+        # GR00T's frequencies exp(-i ln(1e4) / half) as periods 2π .. 2π·1e4 (a period of 1 is constant on integers)
+        temb = sinusoidal_embedding(buckets, cfg.width, 2 * math.pi, 2 * math.pi * 1e4).to(x_t.dtype)  # (B, W)
         a = self.action_w1(x_t)  # (B, H, W)
         a = self.action_w2(torch.cat([a, temb[:, None].expand_as(a)], dim=-1))
         a = self.action_w3(nn.functional.silu(a)) + self.action_pos  # (B, H, W)
