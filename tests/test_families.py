@@ -35,13 +35,7 @@ FAMILIES = {
 TASKS = ["put the bowl on the plate", "pick up the alphabet soup and place it in the basket"]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """One torch thread here: on a shared 2-core machine two threads run these tiny models 10-20x slower."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module", params=sorted(FAMILIES))

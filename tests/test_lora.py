@@ -15,13 +15,7 @@ TINY_OPTIONS = {"num_hidden_layers": 2, "hidden_size": 64, "head_dim": 16, "visi
 HEAD = {"width": 32, "num_layers": 2}  # a small pi head
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """One torch thread here: on a shared 2-core machine two threads run these tiny models 10-20x slower."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def config(**kw) -> PolicyConfig:

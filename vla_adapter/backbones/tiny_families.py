@@ -138,19 +138,20 @@ def build_tiny_smolvlm(seed: int = 0, attn_implementation: str | None = None, **
             "vocab_size": len(tokenizer),
             "pad_token_id": tokenizer.pad_token_id,
         },
-        vision_config={
-            "hidden_size": 64,
-            "intermediate_size": 128,
-            "num_hidden_layers": 2,
-            "num_attention_heads": 4,
-            "image_size": IMAGE_SIZE,
-            "patch_size": PATCH,
-        },
+        vision_config=_tiny_vision(),
         scale_factor=scale,
         image_token_id=processor.image_token_id,
         tie_word_embeddings=True,
     )
     return _seeded(config, seed, attn_implementation), processor
+
+
+def _tiny_vision() -> dict:
+    """The SigLIP-style vision tower both Idefics3 and PaliGemma use here: 2 blocks, width 64."""
+    return {
+        "hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 2, "num_attention_heads": 4,
+        "image_size": IMAGE_SIZE, "patch_size": PATCH,
+    }  # fmt: skip
 
 
 def build_tiny_paligemma(seed: int = 0, attn_implementation: str | None = None, **overrides):
@@ -173,15 +174,7 @@ def build_tiny_paligemma(seed: int = 0, attn_implementation: str | None = None, 
             "vocab_size": len(tokenizer),
             "pad_token_id": tokenizer.pad_token_id,
         },
-        vision_config={
-            "hidden_size": 64,
-            "intermediate_size": 128,
-            "num_hidden_layers": 2,
-            "num_attention_heads": 4,
-            "image_size": IMAGE_SIZE,
-            "patch_size": PATCH,
-            "projection_dim": text["hidden_size"],
-        },
+        vision_config={**_tiny_vision(), "projection_dim": text["hidden_size"]},
         projection_dim=text["hidden_size"],
         image_token_id=processor.image_token_id,
         vocab_size=len(tokenizer),
