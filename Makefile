@@ -10,7 +10,7 @@ export MESA_SHADER_CACHE_DIR := $(CURDIR)/.cache/mesa
 export MUJOCO_GL ?= egl
 export TOKENIZERS_PARALLELISM := false
 
-.PHONY: install test test-fast lint format clean demo
+.PHONY: install test test-fast lint format clean demo bench
 
 install: $(STAMP)
 
@@ -26,6 +26,10 @@ $(STAMP): pyproject.toml
 # (generated on first use into .cache/datasets, reused after). ARGS passes flags and key=value overrides.
 demo: install
 	$(VENV)/bin/accelerate launch recipes/libero_flow_inn.py $(ARGS)
+
+# Per-chunk latency of each head at steps 1, 2, 4, 10 behind the same tiny backbone, with ratios.
+bench: install
+	$(VENV)/bin/vla-adapter bench $(ARGS)
 
 # The full suite (what CI runs).
 test: install

@@ -1,6 +1,6 @@
-"""The ``vla-adapter`` command. Subcommands: ``heads`` (what can be built), ``generate`` (scripted demos), ``version``.
+"""The ``vla-adapter`` command. Subcommands: ``heads``, ``generate`` (scripted demos), ``bench``, ``version``.
 
-Later subcommands (``eval``, ``bench``) register here the same way.
+Later subcommands (``eval``) register here the same way.
 """
 
 from __future__ import annotations
@@ -56,6 +56,12 @@ def _generate(args) -> int:
     return 0
 
 
+def _bench(args) -> int:
+    from vla_adapter.bench import main as bench_main
+
+    return bench_main(args)
+
+
 def _version(_args) -> int:
     from vla_adapter import __version__
 
@@ -80,6 +86,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-attempts", type=int, default=None, help="attempts per task (default 3 * episodes + 5)")
     p.add_argument("--fast-render", action="store_true", help="no MSAA/shadows/reflections: faster, pixels differ")
     p.set_defaults(func=_generate)
+    p = sub.add_parser("bench", help="per-chunk latency of each head at each step count behind one backbone")
+    p.add_argument("--steps", default="1,2,4,10", help="comma-separated step counts")
+    p.add_argument("--repeats", type=int, default=20, help="timed calls per measurement (medians reported)")
+    p.add_argument("--warmup", type=int, default=3, help="untimed calls first")
+    p.add_argument("--batch", type=int, default=1, help="observations per chunk")
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--out", default=None, help="also write the figures as JSON here")
+    p.set_defaults(func=_bench)
     sub.add_parser("version", help="print the package version").set_defaults(func=_version)
     args = parser.parse_args(argv)
     return args.func(args)

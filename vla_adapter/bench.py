@@ -1,0 +1,140 @@
+"""Per-chunk latency of each head at each step count, behind the same backbone, in one run.
+
+    make bench                      # = vla-adapter bench: the tiny Qwen3-VL on this machine's CPU
+    vla-adapter bench --steps 1,2,4,10 --repeats 30 --out bench.json
+
+A chunk costs one backbone forward (the features are computed once, whatever the step count) plus the
+head's sampling at N steps. Both are timed in the same run, on the same observation, so the ratios
+(e.g. flow_inn@1 against pi@10 and groot@4) compare like with like. Times are medians (and p95) over
+``repeats`` after ``warmup`` calls; on a shared machine, trust the ratios more than the absolute numbers.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+DEFAULT_HEADS = ("pi", "groot", "flow_inn")
+INSTRUCTION = "pick up the alphabet soup and place it in the basket, then move the arm back to where it started"
+
+
+def _timed(fn, repeats: int, warmup: int, sync) -> list[float]:
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(repeats):
+        sync()
+        t0 = time.perf_counter()
+        fn()
+        sync()
+        out.append((time.perf_counter() - t0) * 1e3)  # ms
+    return out
+
+
+def _p95(xs: list[float]) -> float:
+    xs = sorted(xs)
+    return xs[min(len(xs) - 1, round(0.95 * (len(xs) - 1)))]
+
+
+@torch.no_grad()
+def run_bench(
+    heads=DEFAULT_HEADS,
+    steps=(1, 2, 4, 10),
+    repeats: int = 20,
+    warmup: int = 3,
+    batch: int = 1,
+    image_size: int = 128,
+    device: str = "cpu",
+    backbone=None,
+    head_options: dict | None = None,
+) -> dict:
+    """Returns {"backbone_ms": {...}, "rows": [{head, num_steps, head_ms, chunk_ms, p95 ..., head_share}], ...}."""
+    from vla_adapter.backbones import build_tiny_qwen3_vl
+    from vla_adapter.backbones.vlm import VLMBackbone
+    from vla_adapter.heads import make_head
+
+    if backbone is None:
+        model, processor = build_tiny_qwen3_vl(seed=0, image_size=image_size)
+        backbone = VLMBackbone(model, processor, layers=(-3, -2, -1))
+    backbone = backbone.to(device).eval()
+    sync = torch.cuda.synchronize if str(device).startswith("cuda") else (lambda: None)
+    g = torch.Generator().manual_seed(0)
+    images = [
+        [torch.randint(0, 256, (image_size, image_size, 3), dtype=torch.uint8, generator=g) for _ in range(2)]
+        for _ in range(batch)
+    ]  # two cameras per sample
+    inputs = backbone.prepare(images, [INSTRUCTION] * batch)
+    features = backbone(inputs)
+    state = torch.randn(batch, 8, generator=g).to(device)
+    backbone_ms = _timed(lambda: backbone(inputs), repeats, warmup, sync)
+    bb = statistics.median(backbone_ms)
+    rows = []
+    for name in heads:
+        head = make_head(
+            name, action_dim=7, horizon=8, feature_dim=backbone.hidden_size, state_dim=8,
+            num_taps=len(backbone.layers), **(head_options or {}).get(name, {}),
+        ).to(device).eval()  # fmt: skip
+        params = sum(p.numel() for p in head.parameters())
+        for n in steps:
+            ms = _timed(lambda head=head, n=n: head.sample_actions(features, state, num_steps=n), repeats, warmup, sync)
+            med = statistics.median(ms)
+            rows.append({
+                "head": name, "num_steps": n, "default_steps": head.config.num_steps, "head_params": params,
+                "head_ms": med, "head_p95_ms": _p95(ms), "chunk_ms": bb + med, "head_share": med / (bb + med),
+            })  # fmt: skip
+    return {
+        "device": torch.cuda.get_device_name() if str(device).startswith("cuda") else "cpu",
+        "threads": torch.get_num_threads(),
+        "batch": batch,
+        "tokens": int(features.hidden.shape[2]),
+        "backbone_ms": {"median": bb, "p95": _p95(backbone_ms)},
+        "rows": rows,
+        "ratios": ratios(rows),
+    }
+
+
+def ratios(rows: list[dict]) -> dict:
+    """Chunk latency of flow_inn@1 against the others at their default steps (lower is faster)."""
+    at = {(r["head"], r["num_steps"]): r["chunk_ms"] for r in rows}
+    out = {}
+    if ("flow_inn", 1) in at:
+        for other, n in (("pi", 10), ("groot", 4)):
+            if (other, n) in at:
+                out[f"flow_inn@1 / {other}@{n}"] = at[("flow_inn", 1)] / at[(other, n)]
+    return out
+
+
+def format_table(result: dict) -> str:
+    lines = [
+        f"device {result['device']} ({result['threads']} threads), batch {result['batch']}, "
+        f"{result['tokens']} backbone tokens; backbone {result['backbone_ms']['median']:.1f} ms "
+        f"(p95 {result['backbone_ms']['p95']:.1f}) once per chunk",
+        "| head | steps | head ms (p95) | chunk ms | head share |",
+        "|---|---|---|---|---|",
+    ]
+    for r in result["rows"]:
+        mark = " (default)" if r["num_steps"] == r["default_steps"] else ""
+        lines.append(
+            f"| {r['head']} | {r['num_steps']}{mark} | {r['head_ms']:.1f} ({r['head_p95_ms']:.1f}) | "
+            f"{r['chunk_ms']:.1f} | {100 * r['head_share']:.0f}% |"
+        )
+    for k, v in result["ratios"].items():
+        lines.append(f"{k}: {v:.2f}x the chunk latency")
+    return "\n".join(lines)
+
+
+def main(args) -> int:
+    steps = [int(s) for s in args.steps.split(",") if s.strip()]
+    if not steps or min(steps) < 1:
+        raise ValueError(f"--steps must be positive integers, got {args.steps!r}")
+    result = run_bench(steps=steps, repeats=args.repeats, warmup=args.warmup, batch=args.batch, device=args.device)
+    print(format_table(result))
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(result, indent=2))
+        print(f"wrote {args.out}")
+    return 0
