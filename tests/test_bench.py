@@ -19,3 +19,19 @@ def test_bench_reports_every_head_and_step_count():
     assert set(result["ratios"]) == {"flow_inn@1 / pi@10", "flow_inn@1 / groot@4"}
     table = format_table(result)
     assert "| flow_inn | 1 (default) |" in table and "flow_inn@1 / pi@10" in table
+
+
+@pytest.mark.slow
+def test_gpu_latency_script_runs_its_code_path_on_the_tiny_model():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run(
+        [sys.executable, str(root / "eval" / "gpu_latency.py"), "--tiny", "--device", "cpu", "--repeats", "1",
+         "--warmup", "0", "--steps", "1,10"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "flow_inn@1 / pi@10" in out.stdout and "| groot | 10 |" in out.stdout

@@ -51,6 +51,7 @@ def run_bench(
     device: str = "cpu",
     backbone=None,
     head_options: dict | None = None,
+    head_dtype: torch.dtype = torch.float32,
 ) -> dict:
     """Returns {"backbone_ms": {...}, "rows": [{head, num_steps, head_ms, chunk_ms, p95 ..., head_share}], ...}."""
     from vla_adapter.backbones import build_tiny_qwen3_vl
@@ -69,6 +70,7 @@ def run_bench(
     ]  # two cameras per sample
     inputs = backbone.prepare(images, [INSTRUCTION] * batch)
     features = backbone(inputs)
+    features = type(features)(features.hidden.to(head_dtype), features.mask)  # as the policy feeds its head
     state = torch.randn(batch, 8, generator=g).to(device)
     backbone_ms = _timed(lambda: backbone(inputs), repeats, warmup, sync)
     bb = statistics.median(backbone_ms)
@@ -77,7 +79,7 @@ def run_bench(
         head = make_head(
             name, action_dim=7, horizon=8, feature_dim=backbone.hidden_size, state_dim=8,
             num_taps=len(backbone.layers), **(head_options or {}).get(name, {}),
-        ).to(device).eval()  # fmt: skip
+        ).to(device=device, dtype=head_dtype).eval()  # fmt: skip
         params = sum(p.numel() for p in head.parameters())
         for n in steps:
             ms = _timed(lambda head=head, n=n: head.sample_actions(features, state, num_steps=n), repeats, warmup, sync)
