@@ -1,7 +1,5 @@
-"""The ``vla-adapter`` command. Subcommands: ``heads``, ``generate`` (scripted demos), ``bench``, ``version``.
-
-Later subcommands (``eval``) register here the same way.
-"""
+"""The ``vla-adapter`` command. Subcommands: ``heads``, ``generate`` (scripted demos), ``eval``, ``bench``,
+``version``."""
 
 from __future__ import annotations
 
@@ -56,6 +54,40 @@ def _generate(args) -> int:
     return 0
 
 
+def _int_list(text: str | None, flag: str) -> list[int] | None:
+    if not text:
+        return None
+    try:
+        return [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise ValueError(f"{flag} must be comma-separated integers, got {text!r}") from None
+
+
+def _eval(args) -> int:
+    from pathlib import Path
+
+    try:
+        tasks, steps = _int_list(args.tasks, "--tasks"), _int_list(args.steps, "--steps")
+        if not Path(args.checkpoint).is_dir():
+            raise FileNotFoundError(f"checkpoint directory {args.checkpoint!r} does not exist")
+        from vla_adapter.evaluate import evaluate, parse_eval_suite, summarize, write_tables
+
+        parse_eval_suite(args.suite, tasks)  # unknown suite / task: before the policy loads
+        evaluate(
+            args.checkpoint, args.suite, tasks, args.episodes_per_task, steps=steps or [], out_dir=args.out,
+            seed=args.seed, video=args.video, fast_render=not args.full_render, resolution=args.resolution,
+            max_steps=args.max_steps, device=args.device,
+        )  # fmt: skip
+    except (ValueError, KeyError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    rows = summarize(args.out)
+    md, csv_path = write_tables(rows, args.out)
+    print(md.read_text(), end="")
+    print(f"wrote {Path(args.out) / 'episodes.jsonl'}, {md}, {csv_path}")
+    return 0
+
+
 def _bench(args) -> int:
     from vla_adapter.bench import main as bench_main
 
@@ -86,6 +118,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-attempts", type=int, default=None, help="attempts per task (default 3 * episodes + 5)")
     p.add_argument("--fast-render", action="store_true", help="no MSAA/shadows/reflections: faster, pixels differ")
     p.set_defaults(func=_generate)
+    p = sub.add_parser("eval", help="closed-loop success and latency of a checkpoint at several step counts")
+    p.add_argument("--checkpoint", required=True, help="a folder written by VLAPolicy.save_pretrained")
+    p.add_argument("--suite", required=True, help="a LIBERO suite (libero_object) or metaworld:<task>[,<task>...]")
+    p.add_argument("--tasks", default=None, help="comma-separated task ids (default: all tasks of the suite)")
+    p.add_argument("--episodes-per-task", type=int, required=True, help="episodes per task and step count")
+    p.add_argument("--steps", default="1,2,4,10", help="comma-separated inference step counts")
+    p.add_argument("--out", required=True, help="results folder; an existing one is continued (resumable)")
+    p.add_argument("--resolution", type=int, default=64, help="the training data's camera resolution (RxR)")
+    p.add_argument("--full-render", action="store_true", help="MSAA/shadows on (for data generated without them)")
+    p.add_argument("--seed", type=int, default=0, help="Meta-World positions and the heads' noise")
+    p.add_argument("--max-steps", type=int, default=None, help="override the suite's max steps per episode")
+    p.add_argument("--video", action="store_true", help="also write a video per episode (mp4; gif without ffmpeg)")
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.set_defaults(func=_eval)
     p = sub.add_parser("bench", help="per-chunk latency of each head at each step count behind one backbone")
     p.add_argument("--steps", default="1,2,4,10", help="comma-separated step counts")
     p.add_argument("--repeats", type=int, default=20, help="timed calls per measurement (medians reported)")

@@ -178,15 +178,22 @@ class LiberoEnv:
             self.raw_obs, _, _, _ = self.env.step(NOOP_ACTION)
         return self.observation()
 
-    def step(self, action) -> tuple[dict, float, bool, dict]:
+    def step(self, action, render: bool = True) -> tuple[dict, float, bool, dict]:
+        """``done`` is the benchmark's own success check (LIBERO's step returns ``_check_success()``).
+        ``render=False`` skips the cameras (the evaluator renders only where the policy reads an observation)."""
         self.raw_obs, reward, done, info = self.env.step(np.asarray(action, dtype=np.float64))
-        return self.observation(), float(reward), bool(done), info
+        return self.observation(render), float(reward), bool(done), info
 
-    def observation(self) -> dict:
+    @property
+    def elapsed_steps(self) -> int:
+        """Simulator steps since the last reset, settling steps included (robosuite's counter)."""
+        return int(self.env.env.timestep)
+
+    def observation(self, render: bool = True) -> dict:
         o = self.raw_obs
         state = np.concatenate([o["robot0_eef_pos"], quat2axisangle(o["robot0_eef_quat"]), o["robot0_gripper_qpos"]])
         obs = {STATE_KEY: state.astype(np.float32), "task": self.task.instruction}
-        if self.resolution is not None:
+        if self.resolution is not None and render:
             for key, cam in CAMERAS.items():
                 obs[key] = rotate_180(self.render(cam))
         return obs
@@ -200,6 +207,15 @@ class LiberoEnv:
         return np.concatenate([np.concatenate([o[f"{n}_pos"], o[f"{n}_quat"]]) for n in self.object_names()]).astype(
             np.float32
         )
+
+    def environment_state(self) -> np.ndarray:
+        """(14,) the generator's ``observation.environment_state``: target object pos + xyzw quat, then the
+        basket's, with the target and basket chosen as ``LiberoObjectExpert.reset`` chooses them."""
+        inner, o = self.env.env, self.raw_obs
+        target = inner.obj_of_interest[0]
+        basket = next(n for n in inner.obj_of_interest[1:] if "basket" in n)
+        parts = [o[f"{target}_pos"], o[f"{target}_quat"], o[f"{basket}_pos"], o[f"{basket}_quat"]]
+        return np.concatenate(parts).astype(np.float32)
 
     def close(self) -> None:
         self.env.close()

@@ -90,16 +90,22 @@ class MetaWorldEnv:
         self.raw_obs, _ = self.env.reset(seed=episode)
         return self.observation()
 
-    def step(self, action) -> tuple[dict, float, bool, dict]:
+    def step(self, action, render: bool = True) -> tuple[dict, float, bool, dict]:
+        """``done`` is the benchmark's own ``info["success"]``; ``render=False`` skips the camera."""
         self.raw_obs, reward, terminated, truncated, info = self.env.step(np.asarray(action, dtype=np.float32))
-        return self.observation(), float(reward), bool(info.get("success", 0.0)), info
+        return self.observation(render), float(reward), bool(info.get("success", 0.0)), info
+
+    @property
+    def elapsed_steps(self) -> int:
+        """Steps since the last reset (the benchmark's path length)."""
+        return int(self.env.curr_path_length)
 
     def expert_action(self) -> np.ndarray:
         return np.asarray(self.expert.get_action(self.raw_obs), dtype=np.float32)
 
-    def observation(self) -> dict:
+    def observation(self, render: bool = True) -> dict:
         obs = {"observation.state": np.asarray(self.raw_obs, dtype=np.float32), "task": instruction(self.task)}
-        if self.resolution:
+        if self.resolution and render:
             obs[CAMERA_KEY] = flip(self.env.render())
         return obs
 

@@ -1,0 +1,151 @@
+"""The evaluator on the real simulators with tiny random-init policies: protocol, resume, failures, tables."""
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from tests.train_tiny import make_policy
+from vla_adapter.cli import main as cli_main
+from vla_adapter.evaluate import (
+    EPISODES_FILE,
+    evaluate,
+    policy_observation,
+    read_episodes,
+    state_layout,
+    summarize,
+    wilson_interval,
+    write_tables,
+)
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+MW_IMAGE = ["observation.images.image"]
+FIELDS = {"suite", "task", "episode", "seed", "head", "num_steps", "success", "env_steps", "policy_ms_per_chunk"}
+
+
+def _save(tmp_path, name: str, nan: bool = False, **kw):
+    policy = make_policy("pi", **kw)
+    if nan:  # a broken checkpoint: every predicted action is NaN
+        for p in policy.head.parameters():
+            p.data.fill_(float("nan"))
+    return policy.save_pretrained(tmp_path / name)
+
+
+def test_metaworld_eval_records_resumes_and_records_failures(tmp_path):
+    ckpt = _save(tmp_path, "mw", action_dim=4, state_dim=39, image_keys=MW_IMAGE)
+    out = tmp_path / "out"
+    kw = dict(steps=[1, 2], out_dir=out, resolution=32, max_steps=10, progress=False)
+    evaluate(ckpt, "metaworld:reach-v3", None, 1, **kw)
+    lines = (out / EPISODES_FILE).read_text().splitlines()
+    assert len(lines) == 2
+    rec = json.loads(lines[0])
+    assert FIELDS <= set(rec) and rec["head"] == "pi" and rec["task"] == "reach-v3" and rec["error"] is None
+    assert rec["env_steps"] == rec["sim_steps"] == 10 and rec["max_steps"] == 10 and rec["success"] is False
+    assert len(rec["policy_ms_per_chunk"]) == 3  # ceil(10 / n_action_steps=4) chunks, each timed
+    assert {json.loads(line)["num_steps"] for line in lines} == {1, 2}
+
+    # resume: a second episode per step count only; the same call again adds nothing; a torn line is dropped
+    evaluate(ckpt, "metaworld:reach-v3", None, 2, **kw)
+    assert len(read_episodes(out)) == 4
+    with open(out / EPISODES_FILE, "a") as f:
+        f.write('{"suite": "metaw')  # an interrupted write
+    evaluate(ckpt, "metaworld:reach-v3", None, 2, **kw)
+    assert len(read_episodes(out)) == 4 and (out / EPISODES_FILE).read_text().endswith("}\n")
+
+    # a policy whose actions are NaN: every episode recorded as a failure with the error, the run goes on
+    bad = _save(tmp_path, "nan", nan=True, action_dim=4, state_dim=39, image_keys=MW_IMAGE)
+    evaluate(bad, "metaworld:reach-v3", [0], 2, **{**kw, "steps": [1], "out_dir": tmp_path / "bad"})
+    recs = read_episodes(tmp_path / "bad")
+    assert len(recs) == 2 and not any(r["success"] for r in recs)
+    assert all("non-finite action at step 0" in r["error"] for r in recs)
+
+    rows = summarize(out)
+    assert [(r["num_steps"], r["episodes"], r["errors"]) for r in rows] == [(1, 2, 0), (2, 2, 0)]
+    assert rows[0]["latency_ms_mean"] > 0 and rows[0]["latency_ms_p95"] >= rows[0]["latency_ms_mean"] * 0.5
+
+
+def test_cli_eval_errors_before_heavy_work(tmp_path, capsys):
+    assert cli_main(["eval", "--checkpoint", str(tmp_path / "no"), "--suite", "libero_object",
+                     "--episodes-per-task", "1", "--out", str(tmp_path / "o")]) == 2  # fmt: skip
+    assert "does not exist" in capsys.readouterr().err
+    ckpt = _save(tmp_path, "mw", action_dim=4, state_dim=39, image_keys=MW_IMAGE)
+    for suite, tasks, msg in [("libero_nope", "0", "unknown suite"), ("metaworld:reach-v3", "3", "task ids [3]")]:
+        argv = ["eval", "--checkpoint", str(ckpt), "--suite", suite, "--tasks", tasks, "--episodes-per-task", "1"]
+        assert cli_main([*argv, "--out", str(tmp_path / "o")]) == 2
+        assert msg in capsys.readouterr().err
+    argv = ["eval", "--checkpoint", str(ckpt), "--suite", "metaworld:reach-v3", "--episodes-per-task", "1"]
+    argv += ["--steps", "2", "--resolution", "32", "--max-steps", "4", "--out", str(tmp_path / "o")]
+    assert cli_main(argv) == 0
+    assert "| metaworld:reach-v3 | pi | 2 | 1 | 0.0% [0.0, 79.3] | 0 |" in capsys.readouterr().out
+    assert (tmp_path / "o" / "summary.csv").is_file()
+    with pytest.raises(ValueError, match="state_dim 9 matches no libero state layout"):
+        state_layout("libero", 9)
+    assert state_layout("libero", 8) is False and state_layout("libero", 22) is True
+
+
+def test_observation_matches_a_stored_demonstration_frame(tmp_path):
+    from vla_adapter.data import LeRobotDataset
+    from vla_adapter.data.generate import generate
+    from vla_adapter.envs.metaworld import MetaWorldEnv
+
+    generate("metaworld:reach-v3", 1, tmp_path / "d", resolution=32, fast_render=True, progress=False)
+    frame = LeRobotDataset(tmp_path / "d")[0]
+    env = MetaWorldEnv("reach-v3", seed=0, resolution=32, fast_render=True)
+    batch = policy_observation(env.reset(0), env, MW_IMAGE, append_object_state=False)
+    env.close()
+    assert torch.equal(batch["observation.images.image"][0], torch.as_tensor(np.asarray(frame[MW_IMAGE[0]])))
+    assert torch.equal(batch["observation.state"][0], torch.as_tensor(np.asarray(frame["observation.state"])))
+    assert batch["task"] == [frame["task"]]
+
+
+def test_wilson_interval_and_tables(tmp_path):
+    lo, hi = wilson_interval(8, 10)
+    assert math.isclose(lo, 0.4902, abs_tol=1e-4) and math.isclose(hi, 0.9433, abs_tol=1e-4)
+    assert wilson_interval(0, 10)[0] == 0.0 and math.isclose(wilson_interval(0, 10)[1], 0.2775, abs_tol=1e-4)
+    recs = [
+        {"checkpoint": "c", "suite": "s", "task": 0, "episode": i, "seed": 0, "head": "pi", "num_steps": 10,
+         "success": i < 8, "env_steps": 5, "policy_ms_per_chunk": [float(i + 1)], "error": None}
+        for i in range(10)
+    ]  # fmt: skip
+    (tmp_path / EPISODES_FILE).write_text("".join(json.dumps(r) + "\n" for r in recs))
+    rows = summarize(tmp_path)
+    assert len(rows) == 1 and rows[0]["successes"] == 8 and rows[0]["success_rate"] == 0.8
+    assert rows[0]["latency_ms_mean"] == 5.5 and math.isclose(rows[0]["latency_ms_p95"], 9.55)
+    md, csv_path = write_tables(rows, tmp_path)
+    assert "| s | pi | 10 | 10 | 80.0% [49.0, 94.3] | 0 | 5.5 | 9.5 |" in md.read_text()
+    (row,) = list(csv.DictReader(open(csv_path)))
+    assert row["successes"] == "8" and math.isclose(float(row["ci95_low"]), lo)
+
+
+@pytest.mark.slow
+def test_libero_protocol_settling_max_steps_and_success(tmp_path):
+    from vla_adapter.envs.libero import NUM_SETTLE_STEPS
+
+    # 8 + 14: trained with the privileged object state appended, so the evaluator appends it too
+    ckpt = _save(tmp_path, "lib", action_dim=7, state_dim=22)
+    recs = evaluate(ckpt, "libero_object", [0], 1, steps=[1], out_dir=tmp_path / "o", resolution=32, max_steps=6,
+                    video=True, progress=False)  # fmt: skip
+    (rec,) = recs
+    assert rec["error"] is None and rec["success"] is False  # the benchmark's check, on a random policy
+    assert rec["env_steps"] == 6 and rec["sim_steps"] == NUM_SETTLE_STEPS + 6  # settling, then max steps
+    assert len(rec["policy_ms_per_chunk"]) == 2
+    assert rec["video"].endswith(("0_s1_e0.mp4", "0_s1_e0.gif"))  # the frames the policy saw, every step
+
+    # the appended state is the generator's: robot state, then target object and basket poses as it records them
+    from vla_adapter.envs.libero import LiberoEnv
+    from vla_adapter.envs.libero_expert import LiberoObjectExpert
+
+    env, expert = LiberoEnv("libero_object", 0, 32, fast_render=True), LiberoObjectExpert()
+    obs = env.reset(0)
+    expert.reset(env)
+    o = env.raw_obs
+    recorded = np.concatenate([o[f"{expert.target}_pos"], o[f"{expert.target}_quat"], o[f"{expert.basket}_pos"],
+                               o[f"{expert.basket}_quat"]]).astype(np.float32)  # fmt: skip
+    batch = policy_observation(obs, env, ["observation.images.image"], append_object_state=True)
+    env.close()
+    assert batch["observation.state"].shape == (1, 22) and batch["observation.images.image"].shape == (1, 32, 32, 3)
+    expected = np.concatenate([obs["observation.state"], recorded])
+    assert torch.equal(batch["observation.state"][0], torch.from_numpy(expected))

@@ -1,0 +1,360 @@
+"""Closed-loop evaluation of a checkpoint in LIBERO or Meta-World, at several inference step counts.
+
+    evaluate("outputs/default_flow_inn/final", "libero_object", tasks=[0, 1], episodes_per_task=10,
+             steps=[1, 2, 4, 10], out_dir="eval/flow_inn")
+    rows = summarize("eval/flow_inn"); write_tables(rows, "eval/flow_inn")
+
+Protocol (the constants live in ``envs/libero.py`` and ``envs/metaworld.py``):
+
+- LIBERO: episode i starts from the benchmark's init state i (``LiberoEnv.reset`` runs the 10 no-op
+  settling steps), at most ``SUITE_MAX_STEPS[suite]`` policy steps after them, success = the benchmark's
+  ``_check_success()`` (returned by the env's step as ``done``).
+- Meta-World (``metaworld:<task>[,<task>...]``): episode i uses the MT1 benchmark's positions i mod 50
+  drawn with ``seed``, at most 500 steps (``max_path_length``), success = ``info["success"]``.
+  IMPORTANT: the generator draws its positions the same way (attempt k -> positions k mod 50, with the
+  policy's seed), so with the same seed the evaluation positions overlap the training ones.
+- Every episode: ``policy.reset()``, then ``policy.select_action(obs, num_steps=N)`` every step, so
+  ``n_action_steps`` actions of each predicted chunk are executed; it stops at success or max steps.
+  ``max_steps`` overrides the suite's limit (for tests and quick runs); it is recorded per episode.
+
+The observation the policy sees is built as the training data stored it, by ``policy_observation``: the
+wrappers' images (same rotation/flip) at ``resolution`` (IMPORTANT: the *dataset's* camera resolution, not
+``PolicyConfig.image_size``, which the processor resizes to; the checkpoint does not record it, so give the
+one the data were generated with: 64 for the embedded default), and the robot state with the privileged
+``observation.environment_state`` appended when the checkpoint was trained that way, which is read from its
+``state_dim`` (8 -> robot state only, 8 + 14 -> appended; Meta-World 39). Cameras are rendered only on the
+steps whose observation the policy reads (chunk boundaries), unless a video is recorded.
+
+Output: ``out_dir/episodes.jsonl``, one JSON line per episode (appended and fsynced line by line); a rerun
+with the same ``out_dir`` skips the episodes already there. An exception inside an episode (simulator
+instability, a non-finite action) records the episode as a failure with the error, and the run goes on.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+EPISODES_FILE = "episodes.jsonl"
+LIBERO_OBJECT_STATE_DIM = 14  # the generator's observation.environment_state: object pose (7) + basket pose (7)
+
+
+# ---------------------------------------------------------------- the shared observation transform
+def state_layout(suite_kind: str, state_dim: int) -> bool:
+    """Whether the checkpoint's state is robot state + object state (True) or robot state only (False)."""
+    from vla_adapter.envs import libero, metaworld
+
+    if suite_kind == "libero":
+        sizes = {libero.STATE_DIM: False, libero.STATE_DIM + LIBERO_OBJECT_STATE_DIM: True}
+    else:
+        sizes = {metaworld.STATE_DIM: False}
+    if state_dim not in sizes:
+        raise ValueError(
+            f"checkpoint state_dim {state_dim} matches no {suite_kind} state layout (expected one of {sorted(sizes)})"
+        )
+    return sizes[state_dim]
+
+
+def policy_observation(obs: dict, env, image_keys: list[str], append_object_state: bool) -> dict:
+    """A wrapper's observation (numpy, the dataset's keys) -> the policy's batch of one:
+    images uint8 (1, H, W, 3), ``observation.state`` (1, S) float32, ``task`` [str]."""
+    import torch
+
+    state = obs["observation.state"]
+    if append_object_state:  # as recipes.load_data: robot state, then the object state
+        state = np.concatenate([state, env.environment_state()])
+    batch = {k: torch.from_numpy(np.ascontiguousarray(obs[k]))[None] for k in image_keys}
+    batch["observation.state"] = torch.from_numpy(state.astype(np.float32))[None]
+    batch["task"] = [obs["task"]]
+    return batch
+
+
+# ---------------------------------------------------------------- suites and envs
+def parse_eval_suite(suite: str, tasks: list[int] | None) -> tuple[str, list]:
+    """('libero', [task ids]) or ('metaworld', [task names]); one-line errors before any heavy work."""
+    if suite.startswith("metaworld:"):
+        from vla_adapter.envs.metaworld import check_tasks
+
+        names = check_tasks([t for t in suite.split(":", 1)[1].split(",") if t])
+        if not names:
+            raise ValueError("metaworld: needs at least one task, e.g. metaworld:pick-place-v3")
+        if tasks is not None:
+            bad = [t for t in tasks if not 0 <= t < len(names)]
+            if bad:
+                raise ValueError(f"task ids {bad} are not in {suite} (it has tasks 0..{len(names) - 1})")
+            names = [names[t] for t in tasks]
+        return "metaworld", names
+    from vla_adapter.envs.libero import SUITE_MAX_STEPS, benchmark_suite, check_task_ids
+
+    if suite not in SUITE_MAX_STEPS:
+        raise ValueError(
+            f"unknown suite {suite!r}; use one of {sorted(SUITE_MAX_STEPS)} or metaworld:<task>[,<task>...]"
+        )
+    ids = list(range(benchmark_suite(suite).n_tasks)) if tasks is None else check_task_ids(suite, list(tasks))
+    return "libero", ids
+
+
+def _make_env(kind: str, suite: str, task, resolution: int, seed: int, fast_render: bool):
+    if kind == "libero":
+        from vla_adapter.envs.libero import LiberoEnv
+
+        return LiberoEnv(suite, task, resolution, fast_render=fast_render)
+    from vla_adapter.envs.metaworld import MetaWorldEnv
+
+    return MetaWorldEnv(task, seed=seed, resolution=resolution or None, fast_render=fast_render)
+
+
+# ---------------------------------------------------------------- records
+def _key(rec: dict) -> tuple:
+    return rec["checkpoint"], rec["suite"], str(rec["task"]), rec["episode"], rec["num_steps"], rec["seed"]
+
+
+def read_episodes(out_dir: str | Path) -> list[dict]:
+    """The records of ``out_dir/episodes.jsonl``; a torn last line (an interrupted write) is dropped."""
+    path = Path(out_dir) / EPISODES_FILE
+    if not path.is_file():
+        return []
+    text = path.read_text()
+    if text and not text.endswith("\n"):  # interrupted mid-line: cut the torn tail so appends stay valid
+        text = text[: text.rfind("\n") + 1]
+        path.write_text(text)
+    return [json.loads(line) for line in text.splitlines() if line.strip()]
+
+
+def _append(path: Path, rec: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(rec) + "\n")  # one write per line
+        f.flush()
+        os.fsync(f.fileno())
+
+
+# ---------------------------------------------------------------- one episode
+def run_episode(policy, env, episode: int, num_steps: int, max_steps: int, append_object_state: bool,
+                video_frames: list | None = None) -> dict:  # fmt: skip
+    """One closed-loop episode: {success, env_steps, sim_steps, policy_ms_per_chunk}."""
+    import torch
+
+    cfg = policy.config
+    policy.reset()
+    obs = env.reset(episode)  # LIBERO: init state `episode` + the settling steps; Meta-World: positions mod 50
+    chunk_ms: list[float] = []
+    success, steps = False, 0
+    while steps < max_steps and not success:
+        if steps % cfg.n_action_steps == 0:  # the queue is empty: the policy reads this observation
+            batch = policy_observation(obs, env, cfg.image_keys, append_object_state)
+            t0 = time.perf_counter()
+            with torch.no_grad():
+                action = policy.select_action(batch, num_steps=num_steps)
+            chunk_ms.append((time.perf_counter() - t0) * 1e3)
+        else:
+            action = policy.select_action(batch, num_steps=num_steps)  # popped from the queue; batch unused
+        action = action[0].float().cpu().numpy()
+        if not np.isfinite(action).all():
+            raise ValueError(f"policy returned a non-finite action at step {steps}: {action.tolist()}")
+        if video_frames is not None:
+            video_frames.append(obs[cfg.image_keys[0]])
+        render = video_frames is not None or (steps + 1) % cfg.n_action_steps == 0
+        obs, _, success, _ = env.step(action, render=render)
+        steps += 1
+    return {
+        "success": bool(success),
+        "env_steps": steps,
+        "sim_steps": env.elapsed_steps,
+        "policy_ms_per_chunk": [round(ms, 3) for ms in chunk_ms],
+    }
+
+
+# ---------------------------------------------------------------- the evaluator
+def evaluate(
+    checkpoint_dir: str | Path,
+    suite: str,
+    tasks: list[int] | None,
+    episodes_per_task: int,
+    steps: list[int] = (1, 2, 4, 10),
+    out_dir: str | Path = "eval/out",
+    seed: int = 0,
+    video: bool = False,
+    fast_render: bool | None = None,
+    progress: bool = True,
+    resolution: int = 64,
+    max_steps: int | None = None,
+    device: str = "cpu",
+) -> list[dict]:
+    """Runs every (task, num_steps, episode) not yet in ``out_dir/episodes.jsonl``; returns all its records.
+
+    ``tasks``: task ids (LIBERO ids, or indices into the Meta-World list; None = all). ``resolution``: the
+    dataset's camera resolution (default 64, the embedded default's). ``fast_render``: as the data were
+    generated (None = True, the embedded default). ``max_steps``: overrides the suite's limit. ``video``:
+    also writes ``out_dir/videos/<task>_s<N>_e<i>.mp4`` (``.gif`` without imageio-ffmpeg) of the first
+    camera (every step rendered).
+    """
+    import torch
+
+    from vla_adapter.policy import VLAPolicy
+
+    if episodes_per_task < 1:
+        raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}")
+    steps = [int(s) for s in steps]
+    if not steps or min(steps) < 1:
+        raise ValueError(f"steps must be positive integers, got {steps}")
+    if max_steps is not None and max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    ckpt = Path(checkpoint_dir)
+    if not ckpt.is_dir():
+        raise FileNotFoundError(f"checkpoint directory {str(ckpt)!r} does not exist")
+    kind, task_list = parse_eval_suite(suite, tasks)
+    policy = VLAPolicy.from_pretrained(ckpt, device=device).eval()
+    cfg = policy.config
+    append = state_layout(kind, cfg.state_dim)
+    from vla_adapter.envs import libero, metaworld
+
+    env_action_dim = libero.ACTION_DIM if kind == "libero" else metaworld.ACTION_DIM
+    if cfg.action_dim != env_action_dim:
+        raise ValueError(f"checkpoint action_dim {cfg.action_dim} differs from {suite}'s {env_action_dim}")
+    camera_keys = list(libero.CAMERAS) if kind == "libero" else ([metaworld.CAMERA_KEY] if resolution else [])
+    missing = [k for k in cfg.image_keys if k not in camera_keys]
+    if missing:
+        raise ValueError(f"checkpoint reads cameras {missing} that {suite} at resolution {resolution} does not have")
+    fast_render = True if fast_render is None else fast_render
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / EPISODES_FILE
+    records = read_episodes(out)
+    done = {_key(r) for r in records}
+    ckpt_id = str(ckpt.resolve())
+    base = {"checkpoint": ckpt_id, "suite": suite, "head": cfg.head, "seed": seed}
+    todo = [
+        (task, n, i)
+        for task in task_list
+        for n in steps
+        for i in range(episodes_per_task)
+        if _key({**base, "task": task, "episode": i, "num_steps": n}) not in done
+    ]
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(todo), desc=f"eval {cfg.head} {suite}", unit="ep", disable=not progress)
+    env, env_task = None, None
+    try:
+        for task, n, i in todo:  # task-major, so one env serves all of a task's episodes
+            rec = {**base, "task": task, "episode": i, "num_steps": n, "max_steps": None, "resolution": resolution}
+            frames: list | None = [] if video else None
+            t0 = time.perf_counter()
+            try:
+                if env is None or env_task != task:
+                    if env is not None:
+                        env.close()
+                    env, env_task = None, None
+                    env, env_task = _make_env(kind, suite, task, resolution, seed, fast_render), task
+                limit = max_steps or env.max_steps
+                rec["max_steps"] = limit
+                torch.manual_seed(seed * 100_003 + i)  # the heads' noise, reproducible per episode
+                rec.update(run_episode(policy, env, i, n, limit, append, frames), error=None)
+            except Exception as e:  # noqa: BLE001 - recorded, and the run goes on
+                rec.update(success=False, error=f"{type(e).__name__}: {e}")
+                rec.setdefault("env_steps", None)
+                rec.setdefault("policy_ms_per_chunk", [])
+                if env is not None:  # the simulator may be in a bad state: a fresh one for the next episode
+                    try:
+                        env.close()
+                    except Exception:  # noqa: BLE001
+                        pass
+                env, env_task = None, None
+            rec["wall_s"] = round(time.perf_counter() - t0, 3)
+            if video and frames:
+                rec["video"] = _write_video(frames, out / "videos" / f"{task}_s{n}_e{i}.mp4", kind)
+            _append(path, rec)
+            records.append(rec)
+            bar.update(1)
+            bar.set_postfix(task=str(task), steps=n, success=rec["success"])
+    finally:
+        bar.close()
+        if env is not None:
+            env.close()
+    return records
+
+
+def _write_video(frames: list, path: Path, kind: str) -> str | None:
+    """The frames the policy saw (stored orientation): mp4 with imageio-ffmpeg installed, else a GIF (Pillow).
+    None where neither writer works; the evaluation itself still counts."""
+    import importlib.util
+
+    fps = 20 if kind == "libero" else 80
+    if importlib.util.find_spec("imageio_ffmpeg") is None:
+        path, fps = path.with_suffix(".gif"), min(fps, 50)  # GIF frame times are in 1/100 s
+    try:
+        import imageio.v2 as imageio
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        kwargs = {"fps": fps} if path.suffix == ".mp4" else {"duration": 1000 / fps, "loop": 0}
+        imageio.mimwrite(path, [np.asarray(f) for f in frames], **kwargs)
+        return str(path)
+    except Exception:  # noqa: BLE001
+        path.unlink(missing_ok=True)
+        return None
+
+
+# ---------------------------------------------------------------- summary
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """The 95% Wilson score interval of a success rate (sensible at 0 and n successes, unlike the normal one)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def summarize(out_dir: str | Path) -> list[dict]:
+    """One row per (suite, head, num_steps): episodes, successes, success rate with its 95% Wilson interval,
+    errors, mean and p95 policy latency per chunk (ms)."""
+    groups: dict[tuple, list[dict]] = {}
+    for rec in read_episodes(out_dir):
+        groups.setdefault((rec["suite"], rec["head"], rec["num_steps"]), []).append(rec)
+    rows = []
+    for (suite, head, n), recs in sorted(groups.items()):
+        k = sum(bool(r["success"]) for r in recs)
+        lo, hi = wilson_interval(k, len(recs))
+        ms = [m for r in recs for m in r.get("policy_ms_per_chunk") or []]
+        rows.append({
+            "suite": suite, "head": head, "num_steps": n, "episodes": len(recs), "successes": k,
+            "success_rate": k / len(recs), "ci95_low": lo, "ci95_high": hi,
+            "errors": sum(r.get("error") is not None for r in recs),
+            "latency_ms_mean": float(np.mean(ms)) if ms else None,
+            "latency_ms_p95": float(np.percentile(ms, 95)) if ms else None,
+        })  # fmt: skip
+    return rows
+
+
+def write_tables(rows: list[dict], out_dir: str | Path) -> tuple[Path, Path]:
+    """``out_dir/summary.md`` and ``out_dir/summary.csv`` from ``summarize``'s rows."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    csv_path, md_path = out / "summary.csv", out / "summary.md"
+    fields = list(rows[0]) if rows else ["suite", "head", "num_steps", "episodes", "successes", "success_rate"]
+    with open(csv_path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        w.writerows(rows)
+
+    def ms(v) -> str:
+        return "-" if v is None else f"{v:.1f}"
+
+    lines = [
+        "| suite | head | steps | episodes | success (95% CI) | errors | latency/chunk mean ms | p95 ms |",
+        "|---|---|---:|---:|---|---:|---:|---:|",
+    ]
+    for r in rows:
+        rate = f"{100 * r['success_rate']:.1f}% [{100 * r['ci95_low']:.1f}, {100 * r['ci95_high']:.1f}]"
+        lines.append(
+            f"| {r['suite']} | {r['head']} | {r['num_steps']} | {r['episodes']} | {rate} | {r['errors']} | "
+            f"{ms(r['latency_ms_mean'])} | {ms(r['latency_ms_p95'])} |"
+        )
+    md_path.write_text("\n".join(lines) + "\n")
+    return md_path, csv_path
