@@ -41,6 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vla_adapter.envs import parse_suite
+
 EPISODES_FILE = "episodes.jsonl"
 LIBERO_OBJECT_STATE_DIM = 14  # the generator's observation.environment_state: object pose (7) + basket pose (7)
 
@@ -78,26 +80,7 @@ def policy_observation(obs: dict, env, image_keys: list[str], append_object_stat
 # ---------------------------------------------------------------- suites and envs
 def parse_eval_suite(suite: str, tasks: list[int] | None) -> tuple[str, list]:
     """('libero', [task ids]) or ('metaworld', [task names]); one-line errors before any heavy work."""
-    if suite.startswith("metaworld:"):
-        from vla_adapter.envs.metaworld import check_tasks
-
-        names = check_tasks([t for t in suite.split(":", 1)[1].split(",") if t])
-        if not names:
-            raise ValueError("metaworld: needs at least one task, e.g. metaworld:pick-place-v3")
-        if tasks is not None:
-            bad = [t for t in tasks if not 0 <= t < len(names)]
-            if bad:
-                raise ValueError(f"task ids {bad} are not in {suite} (it has tasks 0..{len(names) - 1})")
-            names = [names[t] for t in tasks]
-        return "metaworld", names
-    from vla_adapter.envs.libero import SUITE_MAX_STEPS, benchmark_suite, check_task_ids
-
-    if suite not in SUITE_MAX_STEPS:
-        raise ValueError(
-            f"unknown suite {suite!r}; use one of {sorted(SUITE_MAX_STEPS)} or metaworld:<task>[,<task>...]"
-        )
-    ids = list(range(benchmark_suite(suite).n_tasks)) if tasks is None else check_task_ids(suite, list(tasks))
-    return "libero", ids
+    return parse_suite(suite, tasks)
 
 
 def _make_env(kind: str, suite: str, task, resolution: int, seed: int, fast_render: bool):

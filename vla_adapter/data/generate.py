@@ -38,35 +38,18 @@ from pathlib import Path
 import numpy as np
 
 from vla_adapter.data.writer import LeRobotWriter, atomic_write_text
+from vla_adapter.envs import parse_suite as envs_parse_suite
 
 LIBERO_EXPERTS = ("libero_object",)  # suites with a scripted expert
 GENERATION_FILE = "meta/generation.json"
 
 
 def parse_suite(suite: str, tasks: list[int] | None) -> tuple[str, list]:
-    """('libero', [task ids]) or ('metaworld', [task names]); one-line errors for unknown names or ids."""
-    if suite.startswith("metaworld:"):
-        from vla_adapter.envs.metaworld import check_tasks
-
-        names = check_tasks([t for t in suite.split(":", 1)[1].split(",") if t])
-        if not names:
-            raise ValueError("metaworld: needs at least one task, e.g. metaworld:pick-place-v3")
-        if tasks is not None:
-            bad = [t for t in tasks if not 0 <= t < len(names)]
-            if bad:
-                raise ValueError(f"task ids {bad} are not in {suite} (it has tasks 0..{len(names) - 1})")
-            names = [names[t] for t in tasks]
-        return "metaworld", names
-    from vla_adapter.envs.libero import SUITE_MAX_STEPS, benchmark_suite, check_task_ids
-
-    if suite not in SUITE_MAX_STEPS:
-        raise ValueError(
-            f"unknown suite {suite!r}; use one of {sorted(SUITE_MAX_STEPS)} or metaworld:<task>[,<task>...]"
-        )
-    if suite not in LIBERO_EXPERTS:
+    """``envs.parse_suite``, plus: a LIBERO suite needs a scripted expert here."""
+    kind, task_list = envs_parse_suite(suite, tasks)
+    if kind == "libero" and suite not in LIBERO_EXPERTS:
         raise ValueError(f"no scripted expert for {suite!r} yet; suites with one: {list(LIBERO_EXPERTS)}")
-    ids = list(range(benchmark_suite(suite).n_tasks)) if tasks is None else check_task_ids(suite, list(tasks))
-    return "libero", ids
+    return kind, task_list
 
 
 def _libero_features(resolution: int) -> dict:

@@ -18,3 +18,27 @@ def rendering_defaults() -> None:
     """EGL (software Mesa works) and Mesa's shader cache inside the project, unless the user set them."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("MESA_SHADER_CACHE_DIR", str(cache_dir() / "mesa"))
+
+
+def parse_suite(suite: str, tasks: list[int] | None) -> tuple[str, list]:
+    """('libero', [task ids]) or ('metaworld', [task names]); one-line errors before any heavy work."""
+    if suite.startswith("metaworld:"):
+        from vla_adapter.envs.metaworld import check_tasks
+
+        names = check_tasks([t for t in suite.split(":", 1)[1].split(",") if t])
+        if not names:
+            raise ValueError("metaworld: needs at least one task, e.g. metaworld:pick-place-v3")
+        if tasks is not None:
+            bad = [t for t in tasks if not 0 <= t < len(names)]
+            if bad:
+                raise ValueError(f"task ids {bad} are not in {suite} (it has tasks 0..{len(names) - 1})")
+            names = [names[t] for t in tasks]
+        return "metaworld", names
+    from vla_adapter.envs.libero import SUITE_MAX_STEPS, benchmark_suite, check_task_ids
+
+    if suite not in SUITE_MAX_STEPS:
+        raise ValueError(
+            f"unknown suite {suite!r}; use one of {sorted(SUITE_MAX_STEPS)} or metaworld:<task>[,<task>...]"
+        )
+    ids = list(range(benchmark_suite(suite).n_tasks)) if tasks is None else check_task_ids(suite, list(tasks))
+    return "libero", ids
