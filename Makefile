@@ -6,6 +6,7 @@ STAMP := $(VENV)/.installed
 
 # Caches stay inside the project (never the user's home folder).
 export HF_HOME := $(CURDIR)/.cache/huggingface
+export PIP_CACHE_DIR := $(CURDIR)/.cache/pip
 export MESA_SHADER_CACHE_DIR := $(CURDIR)/.cache/mesa
 export MUJOCO_GL ?= egl
 export TOKENIZERS_PARALLELISM := false

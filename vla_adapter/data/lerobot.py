@@ -21,6 +21,7 @@ from __future__ import annotations
 import functools
 import io
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -130,6 +131,16 @@ def _decode_image(value) -> np.ndarray:
     return np.array(Image.open(io.BytesIO(data)).convert("RGB"))  # (H, W, 3) uint8, writable
 
 
+def arrow_cache_dir() -> str | None:
+    """Where ``datasets`` keeps its memory-mapped arrow copies: the user's HF_DATASETS_CACHE / HF_HOME when set,
+    else the project's cache folder (never the home folder unasked)."""
+    if os.environ.get("HF_DATASETS_CACHE") or os.environ.get("HF_HOME"):
+        return None  # datasets' own resolution of the user's settings
+    from vla_adapter.envs import cache_dir
+
+    return str(cache_dir() / "huggingface" / "datasets")
+
+
 class LeRobotDataset:
     """Frames of a local LeRobot dataset (v2.0, v2.1 or v3.0) in our keys; see the module docstring."""
 
@@ -200,7 +211,7 @@ class LeRobotDataset:
         if quiet:
             datasets.disable_progress_bars()
         try:
-            ds = datasets.load_dataset("parquet", data_files=files, split="train")  # memory-mapped arrow cache
+            ds = datasets.load_dataset("parquet", data_files=files, split="train", cache_dir=arrow_cache_dir())
         finally:
             if quiet:
                 datasets.enable_progress_bars()
