@@ -18,6 +18,7 @@ def rendering_defaults() -> None:
     """EGL (software Mesa works) and Mesa's shader cache inside the project, unless the user set them."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("MESA_SHADER_CACHE_DIR", str(cache_dir() / "mesa"))
+    os.environ.setdefault("MPLCONFIGDIR", str(cache_dir() / "matplotlib"))  # matplotlib, imported by the simulators
 
 
 def parse_suite(suite: str, tasks: list[int] | None) -> tuple[str, list]:
