@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 import torch
+from batches import TASKS, A, B, H, make_batch
 
 from vla_adapter import PolicyConfig, VLAPolicy
 from vla_adapter.backbones import TINY_BUILDERS, VLMBackbone
 from vla_adapter.backbones.families import find_decoder
 from vla_adapter.heads import HEADS
 
-B, H, A, S = 2, 4, 7, 8
 SMALL = {
     "pi": {"width": 32, "num_layers": 3},
     "groot": {"width": 32, "num_blocks": 2, "num_context_layers": 1, "num_future_tokens": 2},
@@ -32,7 +32,6 @@ FAMILIES = {
     "tiny-smolvlm": ({}, "Idefics3", "<|im_start|>User:<image><image>open it<end_of_utterance>\nAssistant:"),
     "tiny-paligemma": ({}, "PaliGemma", "<image><image>open it"),
 }
-TASKS = ["put the bowl on the plate", "pick up the alphabet soup and place it in the basket"]
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -44,19 +43,6 @@ def family(request):
     options = FAMILIES[request.param][0]
     model, processor = TINY_BUILDERS[request.param](seed=0, **options)
     return request.param, model, processor
-
-
-def make_batch(b=B, with_action=True):
-    g = torch.Generator().manual_seed(1)
-    batch = {
-        "observation.images.image": torch.randint(0, 256, (b, 64, 64, 3), dtype=torch.uint8, generator=g),
-        "observation.images.wrist_image": torch.rand(b, 3, 48, 64, generator=g),  # float CHW, another size
-        "observation.state": torch.randn(b, S, generator=g),
-        "task": TASKS[:b],
-    }
-    if with_action:
-        batch["action"] = torch.randn(b, H, A, generator=g)
-    return batch
 
 
 def test_prompt_and_padding(family):

@@ -3,6 +3,7 @@ checkpointing, attention implementation and dtype options."""
 
 import pytest
 import torch
+from batches import A, B, H, make_batch
 from safetensors.torch import load_file
 
 from vla_adapter import PolicyConfig, VLAPolicy
@@ -10,7 +11,6 @@ from vla_adapter.backbones import TINY, TINY_BUILDERS, VLMBackbone
 from vla_adapter.backbones.families import find_decoder
 from vla_adapter.backbones.lora import lora_module_names
 
-B, H, A, S = 2, 4, 7, 8
 TINY_OPTIONS = {"num_hidden_layers": 2, "hidden_size": 64, "head_dim": 16, "vision_depth": 1}
 HEAD = {"width": 32, "num_layers": 2}  # a small pi head
 
@@ -29,19 +29,6 @@ def config(**kw) -> PolicyConfig:
         backbone_options=TINY_OPTIONS,
         **kw,
     )
-
-
-def make_batch(with_action=True):
-    g = torch.Generator().manual_seed(1)
-    batch = {
-        "observation.images.image": torch.randint(0, 256, (B, 64, 64, 3), dtype=torch.uint8, generator=g),
-        "observation.images.wrist_image": torch.rand(B, 3, 48, 64, generator=g),
-        "observation.state": torch.randn(B, S, generator=g),
-        "task": ["put the bowl on the plate", "open the top drawer of the cabinet"],
-    }
-    if with_action:
-        batch["action"] = torch.randn(B, H, A, generator=g)
-    return batch
 
 
 @pytest.fixture(scope="module")

@@ -2,14 +2,15 @@
 
 import json
 
+import batches
 import pytest
 import torch
+from batches import A, B, H, S
 
 from vla_adapter import PolicyConfig, VLAPolicy
 from vla_adapter.data.normalize import Normalizer
 from vla_adapter.heads import HEADS
 
-B, H, A, S = 2, 4, 7, 8
 SMALL = {
     "pi": {"width": 32, "num_layers": 3},
     "groot": {"width": 32, "num_blocks": 2, "num_context_layers": 1, "num_future_tokens": 2},
@@ -34,17 +35,7 @@ def make_policy(head="flow_inn", **kw):
 
 
 def make_batch(b=B, with_action=True):
-    g = torch.Generator().manual_seed(1)
-    batch = {
-        "observation.images.image": torch.randint(0, 256, (b, 64, 64, 3), dtype=torch.uint8, generator=g),
-        "observation.images.wrist_image": torch.rand(b, 3, 48, 64, generator=g),  # float CHW, another size
-        "observation.state": torch.randn(b, S, generator=g),
-        "task": ["put the bowl on the plate", "pick up the alphabet soup and place it in the basket"][:b],
-    }
-    if with_action:
-        batch["action"] = torch.randn(b, H, A, generator=g)
-        batch["action_is_pad"] = torch.tensor([[False] * H, [False] * (H - 1) + [True]])[:b]
-    return batch
+    return batches.make_batch(b, with_action, pad_last=True)
 
 
 @pytest.fixture(scope="module")
