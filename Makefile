@@ -11,7 +11,7 @@ export MESA_SHADER_CACHE_DIR := $(CURDIR)/.cache/mesa
 export MUJOCO_GL ?= egl
 export TOKENIZERS_PARALLELISM := false
 
-.PHONY: install test test-fast lint format clean demo bench
+.PHONY: install test test-fast lint format clean demo bench eval eval-quick
 
 install: $(STAMP)
 
@@ -27,6 +27,15 @@ $(STAMP): pyproject.toml
 # (generated on first use into .cache/datasets, reused after). ARGS passes flags and key=value overrides.
 demo: install
 	$(VENV)/bin/accelerate launch recipes/libero_flow_inn.py $(ARGS)
+
+# The heads compared by inference steps: trains (or reuses outputs/eval_matrix) pi, groot and flow_inn on
+# Meta-World and libero_object, evaluates each at steps 1, 2, 4, 10 on held-out starts, writes eval/results/.
+eval: install
+	$(VENV)/bin/vla-adapter eval-matrix --preset full $(ARGS)
+
+# A small Meta-World matrix (~10 min): eval/results/quick/.
+eval-quick: install
+	$(VENV)/bin/vla-adapter eval-matrix --preset quick $(ARGS)
 
 # Per-chunk latency of each head at steps 1, 2, 4, 10 behind the same tiny backbone, with ratios.
 bench: install

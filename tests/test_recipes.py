@@ -53,17 +53,18 @@ def datasets(tmp_path_factory):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("script", ["libero_flow_inn.py", "libero_pi.py", "libero_groot.py", "metaworld.py"])
+@pytest.mark.parametrize("script", ["libero_flow_inn.py", "libero_pi.py", "libero_groot.py", "metaworld_flow_inn.py"])
 def test_each_recipe_runs_a_few_steps(script, datasets, tmp_path):
     from vla_adapter import VLAPolicy
 
-    data = datasets / ("mw" if script == "metaworld.py" else "libero")
-    extra = [] if script == "metaworld.py" else ["--preset", "debug"]
+    if script == "metaworld_flow_inn.py":  # its own embedded data (generating imports the metaworld package)
+        mw = ["data.suite=metaworld:reach-v3", "data.episodes_per_task=1", "data.resolution=32"]
+        extra = [*mw, f"data.cache_dir={tmp_path / 'cache'}"]
+    else:
+        extra = ["--preset", "debug", "--dataset", str(datasets / "libero")]
     args = [
         str(RECIPES / script),
         *extra,
-        "--dataset",
-        str(data),
         "--output-dir",
         str(tmp_path / "out"),
         "--max-steps",
@@ -71,7 +72,7 @@ def test_each_recipe_runs_a_few_steps(script, datasets, tmp_path):
         "train.batch_size=2",
         "policy.image_size=32",
     ]
-    if script == "metaworld.py":
+    if script == "metaworld_flow_inn.py":
         args += ["train.save_every=3"]
     launcher = None
     if script == "libero_flow_inn.py":  # the README's main-job command
@@ -80,7 +81,7 @@ def test_each_recipe_runs_a_few_steps(script, datasets, tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     assert "final loss" in out.stdout and "checkpoint:" in out.stdout
     policy = VLAPolicy.from_pretrained(tmp_path / "out" / "checkpoints" / "step-000003" / "policy")
-    if script == "metaworld.py":
+    if script == "metaworld_flow_inn.py":
         assert (policy.config.action_dim, policy.config.state_dim) == (4, 39)
     else:  # 8-d robot state + 14-d privileged object state (append_object_state in the debug preset)
         assert (policy.config.action_dim, policy.config.state_dim) == (7, 22)
@@ -106,8 +107,8 @@ def test_bad_input_fails_in_one_line_before_training(datasets, tmp_path):
         "train.batch_size=2",
         "policy.image_size=32",
     ]
-    assert run_script([str(RECIPES / "metaworld.py"), *common]).returncode == 0
-    again = run_script([str(RECIPES / "metaworld.py"), *common])
+    assert run_script([str(RECIPES / "metaworld_flow_inn.py"), *common]).returncode == 0
+    again = run_script([str(RECIPES / "metaworld_flow_inn.py"), *common])
     assert again.returncode == 2 and "holds another run's checkpoints" in again.stderr
     mixed = run_script(
         [

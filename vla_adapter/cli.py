@@ -76,7 +76,7 @@ def _eval(args) -> int:
         evaluate(
             args.checkpoint, args.suite, tasks, args.episodes_per_task, steps=steps or [], out_dir=args.out,
             seed=args.seed, video=args.video, fast_render=not args.full_render, resolution=args.resolution,
-            max_steps=args.max_steps, device=args.device,
+            max_steps=args.max_steps, device=args.device, first_episode=args.first_episode,
         )  # fmt: skip
     except (ValueError, KeyError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -85,6 +85,23 @@ def _eval(args) -> int:
     md, csv_path = write_tables(rows, args.out)
     print(md.read_text(), end="")
     print(f"wrote {Path(args.out) / 'episodes.jsonl'}, {md}, {csv_path}")
+    return 0
+
+
+def _eval_matrix(args) -> int:
+    from vla_adapter.matrix import preset, run_matrix
+
+    try:
+        cfg = preset(args.preset)
+        if args.workers is not None:
+            if args.workers < 1:
+                raise ValueError(f"--workers must be >= 1, got {args.workers}")
+            cfg.workers = args.workers
+        out = args.out or ("eval/results" if args.preset == "full" else f"eval/results/{args.preset}")
+        run_matrix(cfg, out, runs=args.runs)
+    except (ValueError, KeyError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     return 0
 
 
@@ -129,9 +146,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--full-render", action="store_true", help="MSAA/shadows on (for data generated without them)")
     p.add_argument("--seed", type=int, default=0, help="Meta-World positions and the heads' noise")
     p.add_argument("--max-steps", type=int, default=None, help="override the suite's max steps per episode")
+    p.add_argument(
+        "--first-episode",
+        type=int,
+        default=0,
+        help="start at this init state / position (e.g. past those a generated training set used)",
+    )
     p.add_argument("--video", action="store_true", help="also write a video per episode (mp4; gif without ffmpeg)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.set_defaults(func=_eval)
+    p = sub.add_parser("eval-matrix", help="make eval: train (or reuse) every head, evaluate at each step count")
+    p.add_argument("--preset", default="full", help="full (make eval, ~1 h on 2 cores) or quick (make eval-quick)")
+    p.add_argument("--out", default=None, help="results folder (default eval/results, quick: eval/results/quick)")
+    p.add_argument("--runs", default="outputs/eval_matrix", help="checkpoints (reused / resumed when present)")
+    p.add_argument("--workers", type=int, default=None, help="jobs at once, one thread each (default 2)")
+    p.set_defaults(func=_eval_matrix)
     p = sub.add_parser("bench", help="per-chunk latency of each head at each step count behind one backbone")
     p.add_argument("--steps", default="1,2,4,10", help="comma-separated step counts")
     p.add_argument("--repeats", type=int, default=20, help="timed calls per measurement (medians reported)")

@@ -94,6 +94,13 @@ def _make_env(kind: str, suite: str, task, resolution: int, seed: int, fast_rend
 
 
 # ---------------------------------------------------------------- records
+def _portable(path: Path) -> str:
+    """The checkpoint as recorded: relative to the working folder when inside it (results files get committed
+    and shared; no machine's absolute path in them), else absolute."""
+    rel = os.path.relpath(path.resolve(), Path.cwd().resolve())
+    return str(path.resolve()) if rel.startswith("..") else rel
+
+
 def _key(rec: dict) -> tuple:
     return rec["checkpoint"], rec["suite"], str(rec["task"]), rec["episode"], rec["num_steps"], rec["seed"]
 
@@ -127,6 +134,7 @@ def run_episode(policy, env, episode: int, num_steps: int, max_steps: int, appen
     policy.reset()
     obs = env.reset(episode)  # LIBERO: init state `episode` + the settling steps; Meta-World: positions mod 50
     chunk_ms: list[float] = []
+    backbone_ms: list[float] = []
     success, steps = False, 0
     while steps < max_steps and not success:
         if steps % cfg.n_action_steps == 0:  # the queue is empty: the policy reads this observation
@@ -135,6 +143,7 @@ def run_episode(policy, env, episode: int, num_steps: int, max_steps: int, appen
             with torch.no_grad():
                 action = policy.select_action(batch, num_steps=num_steps)
             chunk_ms.append((time.perf_counter() - t0) * 1e3)
+            backbone_ms.append(policy.last_timing.get("backbone_ms", float("nan")))
         else:
             action = policy.select_action(batch, num_steps=num_steps)  # popped from the queue; batch unused
         action = action[0].float().cpu().numpy()
@@ -150,6 +159,7 @@ def run_episode(policy, env, episode: int, num_steps: int, max_steps: int, appen
         "env_steps": steps,
         "sim_steps": env.elapsed_steps,
         "policy_ms_per_chunk": [round(ms, 3) for ms in chunk_ms],
+        "backbone_ms_per_chunk": [round(ms, 3) for ms in backbone_ms],
     }
 
 
@@ -168,6 +178,7 @@ def evaluate(
     resolution: int = 64,
     max_steps: int | None = None,
     device: str = "cpu",
+    first_episode: int = 0,
 ) -> list[dict]:
     """Runs every (task, num_steps, episode) not yet in ``out_dir/episodes.jsonl``; returns all its records.
 
@@ -175,7 +186,8 @@ def evaluate(
     dataset's camera resolution (default 64, the embedded default's). ``fast_render``: as the data were
     generated (None = True, the embedded default). ``max_steps``: overrides the suite's limit. ``video``:
     also writes ``out_dir/videos/<task>_s<N>_e<i>.mp4`` (``.gif`` without imageio-ffmpeg) of the first
-    camera (every step rendered).
+    camera (every step rendered). ``first_episode``: episodes ``first_episode ..`` (LIBERO init states /
+    Meta-World positions), e.g. past the ones a generated training set used, to evaluate on held-out starts.
     """
     import torch
 
@@ -186,6 +198,8 @@ def evaluate(
     steps = [int(s) for s in steps]
     if not steps or min(steps) < 1:
         raise ValueError(f"steps must be positive integers, got {steps}")
+    if first_episode < 0:
+        raise ValueError(f"first_episode must be >= 0, got {first_episode}")
     if max_steps is not None and max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
     ckpt = Path(checkpoint_dir)
@@ -211,13 +225,13 @@ def evaluate(
     path = out / EPISODES_FILE
     records = read_episodes(out)
     done = {_key(r) for r in records}
-    ckpt_id = str(ckpt.resolve())
+    ckpt_id = _portable(ckpt)
     base = {"checkpoint": ckpt_id, "suite": suite, "head": cfg.head, "seed": seed}
     todo = [
         (task, n, i)
         for task in task_list
         for n in steps
-        for i in range(episodes_per_task)
+        for i in range(first_episode, first_episode + episodes_per_task)
         if _key({**base, "task": task, "episode": i, "num_steps": n}) not in done
     ]
     from tqdm import tqdm
@@ -296,7 +310,8 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
 
 def summarize(out_dir: str | Path) -> list[dict]:
     """One row per (suite, head, num_steps): episodes, successes, success rate with its 95% Wilson interval,
-    errors, mean and p95 policy latency per chunk (ms)."""
+    errors, mean and p95 policy latency per chunk (ms), and the backbone's share of that latency (the rest is
+    the head's sampling loop and the normalizer)."""
     groups: dict[tuple, list[dict]] = {}
     for rec in read_episodes(out_dir):
         groups.setdefault((rec["suite"], rec["head"], rec["num_steps"]), []).append(rec)
@@ -305,12 +320,15 @@ def summarize(out_dir: str | Path) -> list[dict]:
         k = sum(bool(r["success"]) for r in recs)
         lo, hi = wilson_interval(k, len(recs))
         ms = [m for r in recs for m in r.get("policy_ms_per_chunk") or []]
+        backbone = [m for r in recs for m in r.get("backbone_ms_per_chunk") or []]
+        share = float(np.sum(backbone) / np.sum(ms)) if ms and len(backbone) == len(ms) else None
         rows.append({
             "suite": suite, "head": head, "num_steps": n, "episodes": len(recs), "successes": k,
             "success_rate": k / len(recs), "ci95_low": lo, "ci95_high": hi,
             "errors": sum(r.get("error") is not None for r in recs),
             "latency_ms_mean": float(np.mean(ms)) if ms else None,
             "latency_ms_p95": float(np.percentile(ms, 95)) if ms else None,
+            "backbone_share": share,
         })  # fmt: skip
     return rows
 
@@ -329,15 +347,19 @@ def write_tables(rows: list[dict], out_dir: str | Path) -> tuple[Path, Path]:
     def ms(v) -> str:
         return "-" if v is None else f"{v:.1f}"
 
+    def pct(v) -> str:
+        return "-" if v is None else f"{100 * v:.0f}%"
+
     lines = [
-        "| suite | head | steps | episodes | success (95% CI) | errors | latency/chunk mean ms | p95 ms |",
-        "|---|---|---:|---:|---|---:|---:|---:|",
+        "| suite | head | steps | episodes | success (95% CI) | errors | latency/chunk mean ms | p95 ms "
+        "| backbone share |",
+        "|---|---|---:|---:|---|---:|---:|---:|---:|",
     ]
     for r in rows:
         rate = f"{100 * r['success_rate']:.1f}% [{100 * r['ci95_low']:.1f}, {100 * r['ci95_high']:.1f}]"
         lines.append(
             f"| {r['suite']} | {r['head']} | {r['num_steps']} | {r['episodes']} | {rate} | {r['errors']} | "
-            f"{ms(r['latency_ms_mean'])} | {ms(r['latency_ms_p95'])} |"
+            f"{ms(r['latency_ms_mean'])} | {ms(r['latency_ms_p95'])} | {pct(r.get('backbone_share'))} |"
         )
     md_path.write_text("\n".join(lines) + "\n")
     return md_path, csv_path

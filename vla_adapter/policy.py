@@ -3,6 +3,7 @@
     policy = VLAPolicy(PolicyConfig(head="flow_inn"), stats=stats)
     loss = policy(batch)["loss"]                      # training
     chunk = policy.predict_action_chunk(obs)          # (B, H, A) in robot units; backbone runs once
+    policy.last_timing                                # {"backbone_ms", "head_ms"} of that call
     action = policy.select_action(obs)                # (B, A), from a queue refilled every n_action_steps
     policy.save_pretrained(d); VLAPolicy.from_pretrained(d)
     optimizer = torch.optim.AdamW(policy.get_optim_params())   # backbone_lr and head_lr groups
@@ -19,6 +20,7 @@ training ``action`` (B, H, A) with optional ``action_is_pad`` (B, H) bool (LeRob
 from __future__ import annotations
 
 import json
+import time
 from collections import deque
 from pathlib import Path
 
@@ -73,6 +75,7 @@ class VLAPolicy(nn.Module):
             # non-reentrant: works when the inputs need no grad (LoRA on a frozen embedding)
             base.activation_checkpointing_enable(activation_checkpointing_kwargs={"use_reentrant": False})
         self._queue: deque[torch.Tensor] = deque()
+        self.last_timing: dict[str, float] = {}  # the last predict_action_chunk's backbone_ms / head_ms
 
     def get_optim_params(self) -> list[dict]:
         """Parameter groups for a torch optimizer: the backbone's trainable parameters at ``backbone_lr``
@@ -152,9 +155,19 @@ class VLAPolicy(nn.Module):
     def predict_action_chunk(self, obs: dict, num_steps: int | None = None, noise: torch.Tensor | None = None):
         """(B, H, A) in robot units. The backbone runs once, whatever ``num_steps`` is."""
         self._check_batch(obs, training=False)
+        t0 = self._clock()
         features = self.encode(obs)
+        t1 = self._clock()
         chunk = self.head.sample_actions(features, self._state(obs), num_steps=num_steps, noise=noise)
-        return self.normalizer.unnormalize(self.config.action_key, chunk)
+        chunk = self.normalizer.unnormalize(self.config.action_key, chunk)
+        self.last_timing = {"backbone_ms": (t1 - t0) * 1e3, "head_ms": (self._clock() - t1) * 1e3}
+        return chunk
+
+    def _clock(self) -> float:
+        """perf_counter after the device's queued work (so a CUDA split between backbone and head is real)."""
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        return time.perf_counter()
 
     @torch.no_grad()
     def select_action(self, obs: dict, num_steps: int | None = None) -> torch.Tensor:

@@ -1,0 +1,95 @@
+"""make eval's matrix: the table writer and its comparisons, the plots, and a tiny end-to-end run that trains
+three real checkpoints, evaluates them in Meta-World in two worker processes, then reuses everything."""
+
+import json
+
+import pytest
+
+from vla_adapter.evaluate import EPISODES_FILE
+from vla_adapter.matrix import MatrixConfig, SuiteSpec, compare, preset, run_matrix, write_results
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def _records(head: str, num_steps: int, successes: int, n: int, ms: float) -> list[dict]:
+    return [
+        {"checkpoint": f"ck/{head}", "suite": "metaworld:reach-v3", "task": "reach-v3", "episode": i, "seed": 0,
+         "head": head, "num_steps": num_steps, "success": i < successes, "env_steps": 10, "error": None,
+         "policy_ms_per_chunk": [ms, ms], "backbone_ms_per_chunk": [ms / 4, ms / 4]}
+        for i in range(n)
+    ]  # fmt: skip
+
+
+def test_tables_comparisons_and_plots(tmp_path):
+    cfg = MatrixConfig(suites=[SuiteSpec("mw", "metaworld", eval_suite="metaworld:reach-v3")], steps=(1, 10))
+    table = {"flow_inn": [(1, 19, 5.0), (10, 19, 20.0)], "pi": [(1, 9, 4.0), (10, 1, 20.0)],
+             "groot": [(1, 12, 6.0), (10, 10, 30.0)]}  # fmt: skip
+    for head, cells in table.items():
+        folder = tmp_path / "mw" / head
+        folder.mkdir(parents=True)
+        lines = [json.dumps(r) for n, k, ms in cells for r in _records(head, n, k, 20, ms)]
+        (folder / EPISODES_FILE).write_text("\n".join(lines) + "\n")
+    rows = write_results(cfg, tmp_path)
+    assert len(rows) == 6 and {r["suite"] for r in rows} == {"mw"}
+    md = (tmp_path / "summary.md").read_text()
+    assert "| mw | flow_inn | 1 | 20 | 95.0% [" in md and "| 25% |" in md  # backbone share 1/4
+    # flow_inn@1 19/20 vs pi@10 1/20: separated; the 4 groot@4 is absent (no row): no line for it
+    assert "flow_inn@1 95% (19/20) vs pi@10 5% (1/20): higher, and the 95% intervals do not overlap" in md
+    assert "latency per chunk 0.25x" in md
+    assert "groot@4" not in md
+    assert "pi@1 45% (9/20) vs pi@10 5% (1/20): higher" in md
+    assert (tmp_path / "summary.csv").read_text().splitlines()[0].startswith("suite,head,num_steps")
+    for name in ("success_vs_steps.png", "latency_vs_steps.png"):
+        assert (tmp_path / name).read_bytes()[:8] == PNG_MAGIC
+    assert "NOT measured by vla_adapter" in (tmp_path / "paper_tables.md").read_text()
+
+    rows = [{**r, "num_steps": 4} if r["head"] == "groot" and r["num_steps"] == 10 else r for r in rows]
+    lines = compare(rows)
+    assert any("flow_inn@1 95% (19/20) vs groot@4 50% (10/20): higher, and" in line for line in lines)
+    overlap = [r for r in rows if r["head"] != "flow_inn"] + [
+        {**r, "successes": 11, "success_rate": 0.55, "ci95_low": 0.34, "ci95_high": 0.74}
+        for r in rows
+        if r["head"] == "flow_inn"
+    ]
+    assert any("vs groot@4 50% (10/20): not distinguishable" in line for line in compare(overlap))
+
+
+def test_presets_and_bad_preset():
+    full, quick = preset("full"), preset("quick")
+    assert [s.name for s in full.suites] == ["metaworld", "libero_object"] and full.steps == (1, 2, 4, 10)
+    assert quick.heads == ("pi", "groot", "flow_inn") and all(s.first_episode >= 10 for s in full.suites)
+    with pytest.raises(ValueError, match="unknown eval-matrix preset 'ful'"):
+        preset("ful")
+
+
+@pytest.mark.slow
+def test_tiny_matrix_end_to_end_and_reuse(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # results record checkpoints relative to the working folder
+    overrides = {
+        "data.suite": "metaworld:reach-v3", "data.episodes_per_task": 1, "data.resolution": 32,
+        "data.cache_dir": str(tmp_path / "data"), "train.max_steps": 2, "train.batch_size": 2,
+        "train.save_every": 2, "train.warmup_steps": 1, "policy.image_size": 32,
+    }  # fmt: skip
+    spec = SuiteSpec("mw", "metaworld", overrides, eval_suite="metaworld:reach-v3", episodes_per_task=1,
+                     first_episode=3, max_steps=6)  # fmt: skip
+    cfg = MatrixConfig(suites=[spec], steps=(1, 2), workers=2)
+    out, runs = tmp_path / "results", "runs"
+    rows = run_matrix(cfg, out, runs=runs, progress=False)
+    assert sorted((r["head"], r["num_steps"]) for r in rows) == sorted(
+        (h, n) for h in ("pi", "groot", "flow_inn") for n in (1, 2)
+    )
+    assert all(r["episodes"] == 1 and r["errors"] == 0 and r["latency_ms_mean"] > 0 for r in rows)
+    assert all(0 < r["backbone_share"] < 1 for r in rows)
+    recs = [json.loads(x) for x in (out / "mw" / "pi" / EPISODES_FILE).read_text().splitlines()]
+    assert [r["episode"] for r in recs] == [3, 3] and all(r["env_steps"] == 6 for r in recs)
+    assert not recs[0]["checkpoint"].startswith("/")  # inside the working folder: recorded relative
+    manifest = json.loads((out / "matrix.json").read_text())
+    assert set(manifest["jobs"]) == {"mw/pi", "mw/groot", "mw/flow_inn"} and manifest["wall_s"]["total"] > 0
+    assert (out / "logs" / "train_mw_groot.log").read_text().count("final loss") == 1
+    assert (out / "success_vs_steps.png").read_bytes()[:8] == PNG_MAGIC
+
+    # a rerun reuses the finished checkpoints and episodes: nothing is trained or evaluated again
+    run_matrix(cfg, out, runs=runs, progress=False)
+    assert len((out / "mw" / "pi" / EPISODES_FILE).read_text().splitlines()) == 2
+    assert (out / "logs" / "train_mw_groot.log").read_text().count("final loss") == 1
+    assert "failed" not in capsys.readouterr().out

@@ -1,0 +1,360 @@
+"""``make eval``: the heads compared by inference step count, from a clean checkout, on this machine's CPUs.
+
+    vla-adapter eval-matrix --preset full     # make eval: LIBERO libero_object + Meta-World, ~1 h on 2 cores
+    vla-adapter eval-matrix --preset quick    # make eval-quick: a small Meta-World matrix, ~10 min
+
+For each suite of the preset: generate (or reuse) the scripted demonstrations, train (or reuse, or resume)
+one checkpoint per head with the suite's recipe preset, evaluate each checkpoint at every step count on
+held-out starts (init states / positions from ``first_episode`` on, past those the demonstrations used),
+then write into ``--out``:
+
+- ``summary.md`` / ``summary.csv``: success with its 95% Wilson interval, latency per chunk, backbone share,
+  per (suite, head, steps), and what the intervals allow one to say (the comparisons the paper makes);
+- ``success_vs_steps.png``, ``latency_vs_steps.png``;
+- ``paper_tables.md``: the paper's published tables, labelled as not measured here;
+- ``<suite>/<head>/episodes.jsonl`` (one line per episode; a rerun continues), ``matrix.json`` (the
+  config, versions, wall times), ``logs/`` (each job's output).
+
+Checkpoints go to ``--runs`` (default ``outputs/eval_matrix``); a finished one is reused, an interrupted one
+resumed, one trained with other settings refused (delete it, or pass another ``--runs``). Jobs run in
+``--workers`` processes of one thread each (training and evaluating at once).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+import shutil
+import sys
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+
+HEADS = ("pi", "groot", "flow_inn")
+# The step counts each head is usually run at (the paper's comparison): flow_inn at 1 against these.
+REFERENCE_STEPS = {"pi": 10, "groot": 4}
+PAPER_TABLES = Path(__file__).resolve().parent / "paper_tables.md"
+
+
+@dataclass
+class SuiteSpec:
+    """One suite of the matrix: how its checkpoints are trained and how they are evaluated."""
+
+    name: str  # folder name in the results
+    recipe: str  # recipes preset ('default' = libero_object, 'metaworld')
+    overrides: dict = field(default_factory=dict)  # key=value overrides of the recipe (recipes.apply_override)
+    eval_suite: str = "libero_object"  # the evaluator's suite
+    tasks: list | None = None  # the evaluator's task ids (None = all)
+    episodes_per_task: int = 1
+    first_episode: int = 25  # held out: the generator used starts 0.. (a few per task)
+    max_steps: int | None = None  # per episode (None = the suite's own limit; tests shorten it)
+
+
+@dataclass
+class MatrixConfig:
+    suites: list[SuiteSpec]
+    heads: tuple = HEADS
+    steps: tuple = (1, 2, 4, 10)
+    workers: int = 2
+    seed: int = 0
+
+
+MW_TASKS = ["reach-v3", "push-v3", "button-press-topdown-v3", "drawer-close-v3"]  # hard to trivial (measured, pi)
+
+
+def preset(name: str) -> MatrixConfig:
+    if name == "full":
+        return MatrixConfig(
+            suites=[
+                SuiteSpec(
+                    "metaworld", "metaworld",
+                    {"data.suite": "metaworld:" + ",".join(MW_TASKS), "data.episodes_per_task": 15,
+                     "train.max_steps": 400},
+                    eval_suite="metaworld:" + ",".join(MW_TASKS), episodes_per_task=10,
+                ),
+                SuiteSpec("libero_object", "default", {}, eval_suite="libero_object", tasks=[0, 1, 2, 3, 4]),
+            ]
+        )  # fmt: skip
+    if name == "quick":
+        tasks = ["reach-v3", "drawer-close-v3"]
+        return MatrixConfig(
+            suites=[
+                SuiteSpec(
+                    "metaworld", "metaworld",
+                    {"data.suite": "metaworld:" + ",".join(tasks), "data.episodes_per_task": 5,
+                     "train.max_steps": 150, "train.save_every": 50},
+                    eval_suite="metaworld:" + ",".join(tasks), episodes_per_task=2,
+                )
+            ]
+        )  # fmt: skip
+    raise ValueError(f"unknown eval-matrix preset {name!r}; presets: full, quick")
+
+
+# ---------------------------------------------------------------- jobs (each in its own worker process)
+def recipe_config(spec: SuiteSpec, head: str, runs: Path, seed: int):
+    from vla_adapter.recipes import apply_override
+    from vla_adapter.recipes import preset as recipe_preset
+
+    cfg = recipe_preset(spec.recipe, head)
+    for key, value in spec.overrides.items():
+        apply_override(cfg, key, value)
+    apply_override(cfg, "train.output_dir", str(runs / f"{spec.name}_{head}"))
+    apply_override(cfg, "train.seed", seed)
+    apply_override(cfg, "policy.seed", seed)
+    return cfg
+
+
+def _in_log(log: Path):
+    """Redirects this process's stdout/stderr (file descriptors too, for C libraries) into ``log``."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    f = open(log, "a", buffering=1)
+    sys.stdout.flush(), sys.stderr.flush()
+    os.dup2(f.fileno(), 1), os.dup2(f.fileno(), 2)
+    sys.stdout = sys.stderr = f
+    return f
+
+
+def train_job(spec: SuiteSpec, head: str, runs: str, seed: int, log: str) -> dict:
+    """Trains (or reuses / resumes) one checkpoint; returns its policy folder and the wall time."""
+    _in_log(Path(log))
+    import torch
+
+    torch.set_num_threads(1)
+    from vla_adapter import checkpoint as ckpt
+    from vla_adapter.recipes import apply_override, run
+
+    cfg = recipe_config(spec, head, Path(runs), seed)
+    root = Path(cfg.train.output_dir) / "checkpoints"
+    if root.is_dir() and ckpt.latest_checkpoint(root) is not None:
+        apply_override(cfg, "train.resume", True)  # finished: returns at once; interrupted: continues
+    t0 = time.perf_counter()
+    last = run(cfg)
+    return {"checkpoint": str(Path(last) / "policy"), "train_s": round(time.perf_counter() - t0, 1)}
+
+
+def eval_job(spec: SuiteSpec, head: str, checkpoint: str, steps: tuple, seed: int, out: str, log: str) -> dict:
+    _in_log(Path(log))
+    import torch
+
+    torch.set_num_threads(1)
+    from vla_adapter.evaluate import evaluate
+
+    data = recipe_config(spec, head, Path("."), seed).data
+    t0 = time.perf_counter()
+    recs = evaluate(
+        checkpoint, spec.eval_suite, spec.tasks, spec.episodes_per_task, steps=list(steps), out_dir=out, seed=seed,
+        fast_render=data.fast_render, progress=True, resolution=data.resolution, first_episode=spec.first_episode,
+        max_steps=spec.max_steps,
+    )  # fmt: skip
+    return {"episodes": len(recs), "eval_s": round(time.perf_counter() - t0, 1)}
+
+
+# ---------------------------------------------------------------- the matrix
+def run_matrix(cfg: MatrixConfig, out: str | Path, runs: str | Path = "outputs/eval_matrix", progress: bool = True):
+    """Everything above; returns the summary rows."""
+    import multiprocessing
+
+    from tqdm import tqdm
+
+    from vla_adapter.recipes import load_data
+
+    out, runs = Path(out), Path(runs)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    # Bad settings fail here, in one line, before anything heavy (configs, heads, refusals of other runs).
+    configs = {(s.name, h): recipe_config(s, h, runs, cfg.seed) for s in cfg.suites for h in cfg.heads}
+    from vla_adapter.envs import parse_suite
+
+    for s in cfg.suites:
+        parse_suite(s.eval_suite, s.tasks)
+    timings: dict[str, float] = {}
+    for s in cfg.suites:  # the demonstrations first, once per suite (the generator uses every core itself)
+        t0 = time.perf_counter()
+        print(f"[matrix] data for {s.name} ...", flush=True)
+        load_data(configs[(s.name, cfg.heads[0])])
+        timings[f"data/{s.name}"] = round(time.perf_counter() - t0, 1)
+
+    os.environ["OMP_NUM_THREADS"] = "1"  # the workers: one thread each, inherited at spawn
+    ctx = multiprocessing.get_context("spawn")
+    jobs_total = 2 * len(configs)
+    bar = tqdm(total=jobs_total, desc="eval matrix", unit="job", disable=not progress)
+    results: dict = {}
+    with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=ctx, max_tasks_per_child=1) as pool:
+        pending = {}
+        for s in cfg.suites:  # suite-major: the first suite's evaluations overlap the next suite's training
+            for h in cfg.heads:
+                log = out / "logs" / f"train_{s.name}_{h}.log"
+                fut = pool.submit(train_job, s, h, str(runs), cfg.seed, str(log))
+                pending[fut] = ("train", s, h)
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                kind, s, h = pending.pop(fut)
+                try:
+                    res = fut.result()
+                except Exception as e:  # noqa: BLE001 - reported with its log, the other jobs go on
+                    log = out / "logs" / f"{kind}_{s.name}_{h}.log"
+                    print(f"[matrix] {kind} {s.name}/{h} failed: {type(e).__name__}: {e} (log: {log})", flush=True)
+                    results.setdefault((s.name, h), {})[f"{kind}_error"] = f"{type(e).__name__}: {e}"
+                    bar.update(2 if kind == "train" else 1)
+                    continue
+                results.setdefault((s.name, h), {}).update(res)
+                bar.update(1)
+                if kind == "train":
+                    timings[f"train/{s.name}/{h}"] = res["train_s"]
+                    log = out / "logs" / f"eval_{s.name}_{h}.log"
+                    ev = pool.submit(eval_job, s, h, res["checkpoint"], tuple(cfg.steps), cfg.seed,
+                                     str(out / s.name / h), str(log))  # fmt: skip
+                    pending[ev] = ("eval", s, h)
+                else:
+                    timings[f"eval/{s.name}/{h}"] = res["eval_s"]
+                bar.set_postfix_str(f"{kind} {s.name}/{h} done")
+    bar.close()
+    timings["total"] = round(time.perf_counter() - start, 1)
+    rows = write_results(cfg, out)
+    write_manifest(cfg, out, runs, results, timings)
+    failed = [f"{k[0]}/{k[1]}" for k, v in results.items() if any(x.endswith("_error") for x in v)]
+    if failed:
+        print(f"[matrix] failed jobs: {', '.join(failed)} (see {out / 'logs'})", flush=True)
+    print(f"[matrix] {timings['total'] / 60:.1f} min in all; results in {out}", flush=True)
+    return rows
+
+
+def collect_rows(cfg: MatrixConfig, out: Path) -> list[dict]:
+    from vla_adapter.evaluate import summarize
+
+    rows = []
+    for s in cfg.suites:
+        for h in cfg.heads:
+            for r in summarize(out / s.name / h):
+                rows.append({**r, "suite": s.name})
+    return rows
+
+
+def compare(rows: list[dict]) -> list[str]:
+    """The paper's comparisons, in words: flow_inn at 1 step against pi at 10 and groot at 4 (and each head
+    at 1 step against itself at its reference count), saying whether the 95% intervals separate them."""
+    by = {(r["suite"], r["head"], r["num_steps"]): r for r in rows}
+    lines = []
+    pairs = [(("flow_inn", 1), (h, n)) for h, n in REFERENCE_STEPS.items()]
+    pairs += [((h, 1), (h, n)) for h, n in REFERENCE_STEPS.items()]
+    for suite in sorted({r["suite"] for r in rows}):
+        for (ha, na), (hb, nb) in pairs:
+            a, b = by.get((suite, ha, na)), by.get((suite, hb, nb))
+            if a is None or b is None:
+                continue
+            sa, sb = a["success_rate"], b["success_rate"]
+            sep = a["ci95_low"] > b["ci95_high"] or b["ci95_low"] > a["ci95_high"]
+            verdict = (
+                f"{'higher' if sa > sb else 'lower'}, and the 95% intervals do not overlap"
+                if sep
+                else "not distinguishable: the 95% intervals overlap"
+            )
+            lat = ""
+            if a.get("latency_ms_mean") and b.get("latency_ms_mean"):
+                lat = f"; latency per chunk {a['latency_ms_mean'] / b['latency_ms_mean']:.2f}x"
+            lines.append(
+                f"- {suite}: {ha}@{na} {100 * sa:.0f}% ({a['successes']}/{a['episodes']}) vs {hb}@{nb} "
+                f"{100 * sb:.0f}% ({b['successes']}/{b['episodes']}): {verdict}{lat}"
+            )
+    return lines
+
+
+def write_results(cfg: MatrixConfig, out: Path) -> list[dict]:
+    from vla_adapter.evaluate import write_tables
+
+    rows = collect_rows(cfg, out)
+    md, _ = write_tables(rows, out)
+    text = md.read_text()
+    header = (
+        "# Heads by inference step count (measured by `make eval` on this machine)\n\n"
+        "Success rate with its 95% Wilson interval, over held-out starts; policy latency per predicted chunk "
+        "(backbone + head, CPU, one thread per worker, two workers sharing the machine: compare latencies "
+        "within one table only). Backbone share = the part of that latency spent in the VLM.\n\n"
+    )
+    setup = "\n".join(
+        f"- {s.name}: recipe preset `{s.recipe}` {json.dumps(s.overrides)}; evaluated on `{s.eval_suite}`"
+        f"{'' if s.tasks is None else f' tasks {s.tasks}'}, {s.episodes_per_task} episode(s) per task and step "
+        f"count from start {s.first_episode}"
+        for s in cfg.suites
+    )
+    comparisons = compare(rows)
+    body = header + text + "\n## Set-up\n\n" + setup + "\n\n## What the intervals allow\n\n"
+    body += ("\n".join(comparisons) if comparisons else "- nothing to compare yet") + "\n"
+    body += "\nThe paper's own numbers (not measured here): [paper_tables.md](paper_tables.md).\n"
+    md.write_text(body)
+    shutil.copyfile(PAPER_TABLES, out / "paper_tables.md")
+    if rows:
+        plot(rows, out)
+    return rows
+
+
+def plot(rows: list[dict], out: Path) -> list[Path]:
+    """success_vs_steps.png (with the 95% intervals) and latency_vs_steps.png, one panel per suite."""
+    from vla_adapter.envs import rendering_defaults
+
+    rendering_defaults()  # MPLCONFIGDIR inside the project
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    suites = sorted({r["suite"] for r in rows})
+    paths = []
+    for name, key, ylabel in [
+        ("success_vs_steps.png", "success_rate", "success rate (95% CI)"),
+        ("latency_vs_steps.png", "latency_ms_mean", "policy latency per chunk (ms)"),
+    ]:
+        fig, axes = plt.subplots(1, len(suites), figsize=(5 * len(suites), 3.8), squeeze=False)
+        for ax, suite in zip(axes[0], suites, strict=True):
+            for head in HEADS:
+                rs = [r for r in rows if r["suite"] == suite and r["head"] == head and r.get(key) is not None]
+                rs.sort(key=lambda r: r["num_steps"])
+                if not rs:
+                    continue
+                x = [r["num_steps"] for r in rs]
+                y = [r[key] for r in rs]
+                if key == "success_rate":
+                    err = [[r[key] - r["ci95_low"] for r in rs], [r["ci95_high"] - r[key] for r in rs]]
+                    ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=head)
+                    ax.set_ylim(-0.05, 1.05)
+                else:
+                    ax.plot(x, y, marker="o", label=head)
+            ax.set_xscale("log")
+            ax.set_xticks([1, 2, 4, 10], labels=["1", "2", "4", "10"])
+            ax.set_xlabel("inference steps")
+            ax.set_ylabel(ylabel)
+            ax.set_title(suite)
+            ax.grid(alpha=0.3)
+            ax.legend()
+        fig.tight_layout()
+        fig.savefig(out / name, dpi=110)
+        plt.close(fig)
+        paths.append(out / name)
+    return paths
+
+
+def write_manifest(cfg: MatrixConfig, out: Path, runs: Path, results: dict, timings: dict) -> None:
+    import torch
+
+    from vla_adapter import __version__
+
+    def rel(p: str) -> str:
+        r = os.path.relpath(Path(p).resolve(), Path.cwd().resolve())
+        return p if r.startswith("..") else r
+
+    manifest = {
+        "config": dataclasses.asdict(cfg),
+        "runs": rel(str(runs)),
+        "jobs": {
+            f"{s}/{h}": {k: rel(v) if k == "checkpoint" else v for k, v in r.items()} for (s, h), r in results.items()
+        },  # fmt: skip
+        "wall_s": timings,
+        "versions": {"vla_adapter": __version__, "torch": torch.__version__, "python": platform.python_version()},
+        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(terse=True)},
+        "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
+    (out / "matrix.json").write_text(json.dumps(manifest, indent=2) + "\n")
