@@ -101,6 +101,34 @@ def test_observation_matches_a_stored_demonstration_frame(tmp_path):
     assert batch["task"] == [frame["task"]]
 
 
+@pytest.mark.slow
+def test_libero_observation_matches_a_stored_demonstration_frame(tmp_path):
+    """What the trainer reads from a generated LIBERO episode (both rotated cameras, the robot state with the
+    privileged object state appended by ChunkedDataset) is what the evaluator builds after the same reset."""
+    from vla_adapter.data import LeRobotDataset
+    from vla_adapter.data.chunking import ChunkedDataset
+    from vla_adapter.data.generate import generate
+    from vla_adapter.envs.libero import CAMERAS, LiberoEnv
+    from vla_adapter.recipes import OBJECT_STATE
+
+    generate("libero_object", 1, tmp_path / "d", tasks=[0], resolution=32, fast_render=True, progress=False)
+    ds = LeRobotDataset(tmp_path / "d")
+    cams = list(CAMERAS)
+    stored = ChunkedDataset(ds, horizon=2, image_keys=cams, state_keys=["observation.state", OBJECT_STATE])[0]
+    env = LiberoEnv("libero_object", 0, 32, fast_render=True)
+    try:
+        batch = policy_observation(env.reset(0), env, cams, append_object_state=True)  # episode 0: init state 0
+    finally:
+        env.close()
+    assert batch["observation.state"].shape == (1, 22)
+    assert torch.allclose(batch["observation.state"][0], stored["observation.state"], atol=1e-6)
+    for key in cams:
+        ours, theirs = batch[key][0].int(), torch.as_tensor(np.asarray(stored[key])).int()
+        assert ours.shape == theirs.shape == (32, 32, 3)
+        assert (ours - theirs).abs().max() <= 1, key  # same rotation, resolution and renderer
+    assert batch["task"] == [stored["task"]]
+
+
 def test_wilson_interval_and_tables(tmp_path):
     lo, hi = wilson_interval(8, 10)
     assert math.isclose(lo, 0.4902, abs_tol=1e-4) and math.isclose(hi, 0.9433, abs_tol=1e-4)

@@ -93,3 +93,13 @@ def test_tiny_matrix_end_to_end_and_reuse(tmp_path, capsys, monkeypatch):
     assert len((out / "mw" / "pi" / EPISODES_FILE).read_text().splitlines()) == 2
     assert (out / "logs" / "train_mw_groot.log").read_text().count("final loss") == 1
     assert "failed" not in capsys.readouterr().out
+
+
+def test_cli_refuses_bad_settings_in_one_line(capsys, tmp_path):
+    from vla_adapter.cli import main as cli_main
+
+    assert cli_main(["eval-matrix", "--preset", "ful", "--out", str(tmp_path / "o")]) == 2
+    assert "unknown eval-matrix preset 'ful'" in capsys.readouterr().err
+    assert cli_main(["eval-matrix", "--preset", "quick", "--workers", "0", "--out", str(tmp_path / "o")]) == 2
+    assert "--workers must be >= 1" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()  # nothing written before the settings are known to be good

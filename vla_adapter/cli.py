@@ -98,7 +98,8 @@ def _eval_matrix(args) -> int:
                 raise ValueError(f"--workers must be >= 1, got {args.workers}")
             cfg.workers = args.workers
         out = args.out or ("eval/results" if args.preset == "full" else f"eval/results/{args.preset}")
-        run_matrix(cfg, out, runs=args.runs)
+        runs = args.runs or ("outputs/eval_matrix" if args.preset == "full" else f"outputs/eval_matrix_{args.preset}")
+        run_matrix(cfg, out, runs=runs)
     except (ValueError, KeyError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -158,7 +159,12 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("eval-matrix", help="make eval: train (or reuse) every head, evaluate at each step count")
     p.add_argument("--preset", default="full", help="full (make eval, ~1 h on 2 cores) or quick (make eval-quick)")
     p.add_argument("--out", default=None, help="results folder (default eval/results, quick: eval/results/quick)")
-    p.add_argument("--runs", default="outputs/eval_matrix", help="checkpoints (reused / resumed when present)")
+    p.add_argument(
+        "--runs",
+        default=None,
+        help="checkpoints, reused / resumed when present (default "
+        "outputs/eval_matrix, quick: outputs/eval_matrix_quick)",
+    )
     p.add_argument("--workers", type=int, default=None, help="jobs at once, one thread each (default 2)")
     p.set_defaults(func=_eval_matrix)
     p = sub.add_parser("bench", help="per-chunk latency of each head at each step count behind one backbone")

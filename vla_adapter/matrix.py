@@ -164,7 +164,7 @@ def run_matrix(cfg: MatrixConfig, out: str | Path, runs: str | Path = "outputs/e
     out, runs = Path(out), Path(runs)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    # Bad settings fail here, in one line, before anything heavy (configs, heads, refusals of other runs).
+    # Bad settings fail here, in one line, before anything heavy (overrides, suites, task ids).
     configs = {(s.name, h): recipe_config(s, h, runs, cfg.seed) for s in cfg.suites for h in cfg.heads}
     from vla_adapter.envs import parse_suite
 
@@ -177,41 +177,49 @@ def run_matrix(cfg: MatrixConfig, out: str | Path, runs: str | Path = "outputs/e
         load_data(configs[(s.name, cfg.heads[0])])
         timings[f"data/{s.name}"] = round(time.perf_counter() - t0, 1)
 
+    threads = os.environ.get("OMP_NUM_THREADS")
     os.environ["OMP_NUM_THREADS"] = "1"  # the workers: one thread each, inherited at spawn
     ctx = multiprocessing.get_context("spawn")
-    jobs_total = 2 * len(configs)
-    bar = tqdm(total=jobs_total, desc="eval matrix", unit="job", disable=not progress)
+    bar = tqdm(total=2 * len(configs), desc="eval matrix", unit="job", disable=not progress)
     results: dict = {}
-    with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=ctx, max_tasks_per_child=1) as pool:
-        pending = {}
-        for s in cfg.suites:  # suite-major: the first suite's evaluations overlap the next suite's training
-            for h in cfg.heads:
-                log = out / "logs" / f"train_{s.name}_{h}.log"
-                fut = pool.submit(train_job, s, h, str(runs), cfg.seed, str(log))
-                pending[fut] = ("train", s, h)
-        while pending:
-            done, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in done:
-                kind, s, h = pending.pop(fut)
-                try:
-                    res = fut.result()
-                except Exception as e:  # noqa: BLE001 - reported with its log, the other jobs go on
-                    log = out / "logs" / f"{kind}_{s.name}_{h}.log"
-                    print(f"[matrix] {kind} {s.name}/{h} failed: {type(e).__name__}: {e} (log: {log})", flush=True)
-                    results.setdefault((s.name, h), {})[f"{kind}_error"] = f"{type(e).__name__}: {e}"
-                    bar.update(2 if kind == "train" else 1)
-                    continue
-                results.setdefault((s.name, h), {}).update(res)
-                bar.update(1)
-                if kind == "train":
-                    timings[f"train/{s.name}/{h}"] = res["train_s"]
-                    log = out / "logs" / f"eval_{s.name}_{h}.log"
-                    ev = pool.submit(eval_job, s, h, res["checkpoint"], tuple(cfg.steps), cfg.seed,
-                                     str(out / s.name / h), str(log))  # fmt: skip
-                    pending[ev] = ("eval", s, h)
-                else:
-                    timings[f"eval/{s.name}/{h}"] = res["eval_s"]
-                bar.set_postfix_str(f"{kind} {s.name}/{h} done")
+    # Our own queue, not the pool's: a finished training's evaluation goes first, so results of the first
+    # suite come while the next one trains.
+    queue = [("train", s, h) for s in cfg.suites for h in cfg.heads]
+    try:
+        with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=ctx, max_tasks_per_child=1) as pool:
+            pending: dict = {}
+            while queue or pending:
+                while queue and len(pending) < cfg.workers:
+                    kind, s, h = job = queue.pop(0)
+                    log = str(out / "logs" / f"{kind}_{s.name}_{h}.log")
+                    if kind == "train":
+                        fut = pool.submit(train_job, s, h, str(runs), cfg.seed, log)
+                    else:
+                        ckpt = results[(s.name, h)]["checkpoint"]
+                        fut = pool.submit(eval_job, s, h, ckpt, tuple(cfg.steps), cfg.seed, str(out / s.name / h), log)
+                    pending[fut] = job
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    kind, s, h = pending.pop(fut)
+                    try:
+                        res = fut.result()
+                    except Exception as e:  # noqa: BLE001 - reported with its log, the other jobs go on
+                        log = out / "logs" / f"{kind}_{s.name}_{h}.log"
+                        print(f"[matrix] {kind} {s.name}/{h} failed: {type(e).__name__}: {e} (log: {log})", flush=True)
+                        results.setdefault((s.name, h), {})[f"{kind}_error"] = f"{type(e).__name__}: {e}"
+                        bar.update(2 if kind == "train" else 1)
+                        continue
+                    results.setdefault((s.name, h), {}).update(res)
+                    timings[f"{kind}/{s.name}/{h}"] = res[f"{kind}_s"]
+                    if kind == "train":
+                        queue.insert(0, ("eval", s, h))
+                    bar.update(1)
+                    bar.set_postfix_str(f"{kind} {s.name}/{h} done")
+    finally:
+        if threads is None:
+            os.environ.pop("OMP_NUM_THREADS", None)
+        else:
+            os.environ["OMP_NUM_THREADS"] = threads
     bar.close()
     timings["total"] = round(time.perf_counter() - start, 1)
     rows = write_results(cfg, out)
