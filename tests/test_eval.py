@@ -133,6 +133,10 @@ def test_wilson_interval_and_tables(tmp_path):
     lo, hi = wilson_interval(8, 10)
     assert math.isclose(lo, 0.4902, abs_tol=1e-4) and math.isclose(hi, 0.9433, abs_tol=1e-4)
     assert wilson_interval(0, 10)[0] == 0.0 and math.isclose(wilson_interval(0, 10)[1], 0.2775, abs_tol=1e-4)
+    for n in range(1, 200):  # the rate lies inside its interval, rounding included (plots draw p - lo, hi - p)
+        for k in (0, n // 3, n):
+            lo_k, hi_k = wilson_interval(k, n)
+            assert lo_k <= k / n <= hi_k, (k, n)
     recs = [
         {"checkpoint": "c", "suite": "s", "task": 0, "episode": i, "seed": 0, "head": "pi", "num_steps": 10,
          "success": i < 8, "env_steps": 5, "policy_ms_per_chunk": [float(i + 1)], "error": None}

@@ -22,7 +22,7 @@ def _records(head: str, num_steps: int, successes: int, n: int, ms: float) -> li
 
 def test_tables_comparisons_and_plots(tmp_path):
     cfg = MatrixConfig(suites=[SuiteSpec("mw", "metaworld", eval_suite="metaworld:reach-v3")], steps=(1, 10))
-    table = {"flow_inn": [(1, 19, 5.0), (10, 19, 20.0)], "pi": [(1, 9, 4.0), (10, 1, 20.0)],
+    table = {"flow_inn": [(1, 19, 5.0), (10, 19, 20.0)], "pi": [(1, 9, 4.0), (10, 1, 20.0), (2, 0, 8.0), (4, 20, 12.0)],
              "groot": [(1, 12, 6.0), (10, 10, 30.0)]}  # fmt: skip
     for head, cells in table.items():
         folder = tmp_path / "mw" / head
@@ -30,7 +30,7 @@ def test_tables_comparisons_and_plots(tmp_path):
         lines = [json.dumps(r) for n, k, ms in cells for r in _records(head, n, k, 20, ms)]
         (folder / EPISODES_FILE).write_text("\n".join(lines) + "\n")
     rows = write_results(cfg, tmp_path)
-    assert len(rows) == 6 and {r["suite"] for r in rows} == {"mw"}
+    assert len(rows) == 8 and {r["suite"] for r in rows} == {"mw"}
     md = (tmp_path / "summary.md").read_text()
     assert "| mw | flow_inn | 1 | 20 | 95.0% [" in md and "| 25% |" in md  # backbone share 1/4
     # flow_inn@1 19/20 vs pi@10 1/20: separated; the 4 groot@4 is absent (no row): no line for it
@@ -38,6 +38,8 @@ def test_tables_comparisons_and_plots(tmp_path):
     assert "latency per chunk 0.25x" in md
     assert "groot@4" not in md
     assert "pi@1 45% (9/20) vs pi@10 5% (1/20): higher" in md
+    assert "| mw task | pi@1 | pi@10 | groot@1 | groot@10 | flow_inn@1 | flow_inn@10 |" in md
+    assert "| reach-v3 | 9/20 | 1/20 | 12/20 | 10/20 | 19/20 | 19/20 |" in md
     assert (tmp_path / "summary.csv").read_text().splitlines()[0].startswith("suite,head,num_steps")
     for name in ("success_vs_steps.png", "latency_vs_steps.png"):
         assert (tmp_path / name).read_bytes()[:8] == PNG_MAGIC
@@ -91,7 +93,8 @@ def test_tiny_matrix_end_to_end_and_reuse(tmp_path, capsys, monkeypatch):
     # a rerun reuses the finished checkpoints and episodes: nothing is trained or evaluated again
     run_matrix(cfg, out, runs=runs, progress=False)
     assert len((out / "mw" / "pi" / EPISODES_FILE).read_text().splitlines()) == 2
-    assert (out / "logs" / "train_mw_groot.log").read_text().count("final loss") == 1
+    log = (out / "logs" / "train_mw_groot.log").read_text()
+    assert log.count("final loss") == 1 and log.count("already trained to step 2") == 1
     assert "failed" not in capsys.readouterr().out
 
 

@@ -290,7 +290,8 @@ def write_results(cfg: MatrixConfig, out: Path) -> list[dict]:
         for s in cfg.suites
     )
     comparisons = compare(rows)
-    body = header + text + "\n## Set-up\n\n" + setup + "\n\n## What the intervals allow\n\n"
+    body = header + text + "\n## Set-up\n\n" + setup + "\n\n## Successes per task\n\n" + per_task(cfg, out)
+    body += "\n## What the intervals allow\n\n"
     body += ("\n".join(comparisons) if comparisons else "- nothing to compare yet") + "\n"
     body += "\nThe paper's own numbers (not measured here): [paper_tables.md](paper_tables.md).\n"
     md.write_text(body)
@@ -298,6 +299,29 @@ def write_results(cfg: MatrixConfig, out: Path) -> list[dict]:
     if rows:
         plot(rows, out)
     return rows
+
+
+def per_task(cfg: MatrixConfig, out: Path) -> str:
+    """A Markdown table per suite: successes / episodes of each task, one column per head@steps (shows which
+    tasks every head solves or none does, and where they differ)."""
+    from vla_adapter.evaluate import read_episodes
+
+    parts = []
+    for s in cfg.suites:
+        cells: dict[tuple, list[bool]] = {}
+        for h in cfg.heads:
+            for r in read_episodes(out / s.name / h):
+                cells.setdefault((str(r["task"]), f"{h}@{r['num_steps']}"), []).append(bool(r["success"]))
+        if not cells:
+            continue
+        cols = [f"{h}@{n}" for h in cfg.heads for n in cfg.steps]
+        tasks = sorted({t for t, _ in cells}, key=lambda t: (len(t), t))
+        lines = [f"| {s.name} task | " + " | ".join(cols) + " |", "|---|" + "---:|" * len(cols)]
+        for t in tasks:
+            row = [f"{sum(v)}/{len(v)}" if (v := cells.get((t, c))) else "-" for c in cols]
+            lines.append(f"| {t} | " + " | ".join(row) + " |")
+        parts.append("\n".join(lines) + "\n")
+    return "\n".join(parts)
 
 
 def plot(rows: list[dict], out: Path) -> list[Path]:

@@ -346,10 +346,10 @@ def train(policy: VLAPolicy, dataset, cfg: TrainConfig, collate_fn, *, accelerat
     bar.close()
     if cfg.tracker != "none":
         accelerator.end_training()
-    if last is None:  # resumed a finished run
-        last = resume_from
+    finished_before = start_step >= cfg.max_steps  # resumed a run that had already reached max_steps
     if is_main:
-        print(f"final loss {loss_value:.4f}; checkpoint: {last / 'policy'}; logs: {Path(cfg.output_dir) / 'logs'}")
+        done_text = f"already trained to step {start_step}" if finished_before else f"final loss {loss_value:.4f}"
+        print(f"{done_text}; checkpoint: {last / 'policy'}; logs: {Path(cfg.output_dir) / 'logs'}")
     return last
 
 
