@@ -1,6 +1,7 @@
 """make eval's matrix: the table writer and its comparisons, the plots, and a tiny end-to-end run that trains
 three real checkpoints, evaluates them in Meta-World in two worker processes, then reuses everything."""
 
+import dataclasses
 import json
 
 import pytest
@@ -96,6 +97,12 @@ def test_tiny_matrix_end_to_end_and_reuse(tmp_path, capsys, monkeypatch):
     log = (out / "logs" / "train_mw_groot.log").read_text()
     assert log.count("final loss") == 1 and log.count("already trained to step 2") == 1
     assert "failed" not in capsys.readouterr().out
+
+    # the same run folders with other settings: refused in one line before anything runs
+    other = MatrixConfig(suites=[dataclasses.replace(spec, overrides={**overrides, "train.max_steps": 3})])
+    with pytest.raises(ValueError, match="runs/mw_pi holds a run trained with other settings"):
+        run_matrix(other, tmp_path / "other", runs=runs, progress=False)
+    assert not (tmp_path / "other" / "mw").exists()
 
 
 def test_cli_refuses_bad_settings_in_one_line(capsys, tmp_path):

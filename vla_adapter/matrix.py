@@ -107,6 +107,27 @@ def recipe_config(spec: SuiteSpec, head: str, runs: Path, seed: int):
     return cfg
 
 
+SETTINGS_FILE = "matrix_settings.json"  # beside checkpoints/: the recipe settings the run was started with
+
+
+def run_settings(cfg) -> dict:
+    """What must match for a run folder to be reused or resumed (the whole recipe, less the resume flags)."""
+    settings = dataclasses.asdict(cfg)
+    for flag in ("resume", "overwrite"):
+        settings["train"].pop(flag, None)
+    return json.loads(json.dumps(settings))  # tuples -> lists, as read back from the file
+
+
+def check_run_folder(cfg) -> None:
+    """One-line refusal when a run folder holds a run of other settings (before any heavy work)."""
+    path = Path(cfg.train.output_dir) / SETTINGS_FILE
+    if path.is_file() and json.loads(path.read_text()) != run_settings(cfg):
+        raise ValueError(
+            f"{cfg.train.output_dir} holds a run trained with other settings (see {path}); delete it, or pass "
+            "another --runs folder"
+        )
+
+
 def _in_log(log: Path):
     """Redirects this process's stdout/stderr (file descriptors too, for C libraries) into ``log``."""
     log.parent.mkdir(parents=True, exist_ok=True)
@@ -127,6 +148,10 @@ def train_job(spec: SuiteSpec, head: str, runs: str, seed: int, log: str) -> dic
     from vla_adapter.recipes import apply_override, run
 
     cfg = recipe_config(spec, head, Path(runs), seed)
+    check_run_folder(cfg)
+    settings = Path(cfg.train.output_dir) / SETTINGS_FILE
+    settings.parent.mkdir(parents=True, exist_ok=True)
+    settings.write_text(json.dumps(run_settings(cfg), indent=2) + "\n")
     root = Path(cfg.train.output_dir) / "checkpoints"
     if root.is_dir() and ckpt.latest_checkpoint(root) is not None:
         apply_override(cfg, "train.resume", True)  # finished: returns at once; interrupted: continues
@@ -162,14 +187,16 @@ def run_matrix(cfg: MatrixConfig, out: str | Path, runs: str | Path = "outputs/e
     from vla_adapter.recipes import load_data
 
     out, runs = Path(out), Path(runs)
-    out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    # Bad settings fail here, in one line, before anything heavy (overrides, suites, task ids).
+    # Bad settings fail here, in one line, before anything heavy (overrides, suites, task ids, run folders).
     configs = {(s.name, h): recipe_config(s, h, runs, cfg.seed) for s in cfg.suites for h in cfg.heads}
     from vla_adapter.envs import parse_suite
 
     for s in cfg.suites:
         parse_suite(s.eval_suite, s.tasks)
+    for c in configs.values():
+        check_run_folder(c)
+    out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
     for s in cfg.suites:  # the demonstrations first, once per suite (the generator uses every core itself)
         t0 = time.perf_counter()
