@@ -20,7 +20,10 @@ def run_script(args: list[str], launcher: list[str] | None = None, env_extra: di
 
 
 def test_presets_and_overrides():
-    cfg = parse_args(["--max-steps", "7", "batch_size=3", 'policy.head_options={"width": 64}', "--seed", "5"], "pi")
+    # overrides before, between and after the flags
+    cfg = parse_args(["train.grad_accum=2", "--max-steps", "7", "batch_size=3", 'policy.head_options={"width": 64}',
+                      "--seed", "5"], "pi")  # fmt: skip
+    assert cfg.train.grad_accum == 2
     assert cfg.train.max_steps == 7 and cfg.train.batch_size == 3 and cfg.policy.head == "pi"
     assert cfg.policy.head_options == {"width": 64} and cfg.train.seed == 5 and cfg.policy.seed == 5
     assert cfg.data.append_object_state  # on for the embedded default ...

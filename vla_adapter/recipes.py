@@ -182,7 +182,7 @@ def parse_args(argv: list[str] | None, head: str, description: str = "") -> Reci
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --output-dir")
     p.add_argument("--overwrite", action="store_true", help="replace another run's checkpoints in --output-dir")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="any config field, e.g. train.batch_size=4")
-    args = p.parse_args(argv)
+    args = p.parse_intermixed_args(argv)  # key=value overrides before and after the flags
     cfg = preset(args.preset, args.head)
     flags = {
         "train.max_steps": args.max_steps, "train.output_dir": args.output_dir, "data.dataset": args.dataset,
