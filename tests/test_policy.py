@@ -193,3 +193,26 @@ def test_normalizer_modes_round_trip():
         Normalizer({"k": {"mean": [0.0]}}, {"k": "quantile"})
     with pytest.raises(ValueError, match="3 dims but the data has 2"):
         Normalizer(st, {"k": "mean_std"}).normalize("k", torch.zeros(1, 2))
+
+
+@pytest.mark.parametrize("finetune", ["full", "lora"])
+def test_initial_weights_come_from_config_seed_not_the_global_rng(finetune):
+    """Two runs of one recipe must start from the same weights, whatever the global RNG holds."""
+    from tests.train_tiny import make_policy
+
+    def weights(global_seed: int, **kw) -> dict:
+        torch.manual_seed(global_seed)
+        return {k: v.clone() for k, v in make_policy("flow_inn", finetune=finetune, **kw).state_dict().items()}
+
+    a, b, other = weights(1), weights(2), weights(1, seed=7)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    head = [k for k in a if k.startswith("head.") and a[k].dim() > 1]
+    assert head and any(not torch.equal(a[k], other[k]) for k in head)  # config.seed does change the head
+    if finetune == "lora":
+        lora = [k for k in a if "lora_A" in k]
+        assert lora and any(not torch.equal(a[k], other[k]) for k in lora)
+    torch.manual_seed(3)
+    before = torch.rand(1)
+    torch.manual_seed(3)
+    make_policy("pi")
+    assert torch.equal(torch.rand(1), before)  # building a policy leaves the caller's RNG alone

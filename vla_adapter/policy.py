@@ -49,15 +49,21 @@ class VLAPolicy(nn.Module):
         self.backbone = backbone if backbone is not None else build_backbone(config)
         if self.backbone.layers != tuple(config.layers):
             raise ValueError(f"backbone taps {self.backbone.layers} differ from PolicyConfig.layers {config.layers}")
-        self.head = make_head(
-            config.head,
-            action_dim=config.action_dim,
-            horizon=config.horizon,
-            feature_dim=self.backbone.hidden_size,
-            state_dim=config.state_dim,
-            num_taps=len(config.layers),
-            **config.head_options,
-        )
+        # IMPORTANT: the head's (and LoRA's) random init comes from config.seed, not from whatever the global
+        # RNG holds, so two runs of one recipe start from the same weights (the tiny backbone seeds itself).
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(config.seed)
+            self.head = make_head(
+                config.head,
+                action_dim=config.action_dim,
+                horizon=config.horizon,
+                feature_dim=self.backbone.hidden_size,
+                state_dim=config.state_dim,
+                num_taps=len(config.layers),
+                **config.head_options,
+            )
+            if config.finetune == "lora":
+                apply_lora(self.backbone, config.lora_targets, config.lora_rank, config.lora_alpha, config.lora_vision)
         if stats is None:
             self.normalizer = Normalizer.identity([config.state_key, config.action_key])
         elif isinstance(stats, Normalizer):
@@ -66,8 +72,6 @@ class VLAPolicy(nn.Module):
             self.normalizer = Normalizer(stats, config.normalization, config.raw_dims)
         if config.finetune == "frozen":
             self.backbone.requires_grad_(False)
-        elif config.finetune == "lora":
-            apply_lora(self.backbone, config.lora_targets, config.lora_rank, config.lora_alpha, config.lora_vision)
         if config.gradient_checkpointing:
             base = self.backbone.base_model
             if not getattr(base, "supports_gradient_checkpointing", False):
