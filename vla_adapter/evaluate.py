@@ -94,11 +94,12 @@ def _make_env(kind: str, suite: str, task, resolution: int, seed: int, fast_rend
 
 
 # ---------------------------------------------------------------- records
-def _portable(path: Path) -> str:
+def portable_path(path: str | Path) -> str:
     """The checkpoint as recorded: relative to the working folder when inside it (results files get committed
     and shared; no machine's absolute path in them), else absolute."""
-    rel = os.path.relpath(path.resolve(), Path.cwd().resolve())
-    return str(path.resolve()) if rel.startswith("..") else rel
+    path = Path(path).resolve()
+    rel = os.path.relpath(path, Path.cwd().resolve())
+    return str(path) if rel.startswith("..") else rel
 
 
 def _key(rec: dict) -> tuple:
@@ -225,7 +226,7 @@ def evaluate(
     path = out / EPISODES_FILE
     records = read_episodes(out)
     done = {_key(r) for r in records}
-    ckpt_id = _portable(ckpt)
+    ckpt_id = portable_path(ckpt)
     base = {"checkpoint": ckpt_id, "suite": suite, "head": cfg.head, "seed": seed}
     todo = [
         (task, n, i)

@@ -400,17 +400,15 @@ def write_manifest(cfg: MatrixConfig, out: Path, runs: Path, results: dict, timi
     import torch
 
     from vla_adapter import __version__
-
-    def rel(p: str) -> str:
-        r = os.path.relpath(Path(p).resolve(), Path.cwd().resolve())
-        return p if r.startswith("..") else r
+    from vla_adapter.evaluate import portable_path
 
     manifest = {
         "config": dataclasses.asdict(cfg),
-        "runs": rel(str(runs)),
+        "runs": portable_path(runs),
         "jobs": {
-            f"{s}/{h}": {k: rel(v) if k == "checkpoint" else v for k, v in r.items()} for (s, h), r in results.items()
-        },  # fmt: skip
+            f"{s}/{h}": {k: portable_path(v) if k == "checkpoint" else v for k, v in r.items()}
+            for (s, h), r in results.items()
+        },
         "wall_s": timings,
         "versions": {"vla_adapter": __version__, "torch": torch.__version__, "python": platform.python_version()},
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(terse=True)},
