@@ -97,9 +97,13 @@ class FlowINNHead(FlowMatchingHead):
     def adapt(self, x_hat: torch.Tensor, cond) -> tuple[torch.Tensor, torch.Tensor]:
         """x̂ (B, H, A) -> (x_pre (B, H, A), ỹ (B, H*A))."""
         b = x_hat.shape[0]
-        y = self.inn(x_hat.reshape(b, -1), cond)  # (B, H*A)
-        y_sphere = self.config.sphere_radius * y / y.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-        return self.inn.inverse(y_sphere, cond).view_as(x_hat), y_sphere
+        # fp32 with autocast off (a bf16 norm or shift would break the exact round trip); x_pre in x̂'s dtype
+        with torch.autocast(device_type=x_hat.device.type, enabled=False):
+            x = x_hat.reshape(b, -1).to(torch.promote_types(x_hat.dtype, torch.float32))  # (B, H*A)
+            y = self.inn(x, cond)  # (B, H*A)
+            y_sphere = self.config.sphere_radius * y / y.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+            x_pre = self.inn.inverse(y_sphere, cond)  # (B, H*A)
+        return x_pre.view_as(x_hat).to(x_hat.dtype), y_sphere
 
     def loss_terms(self, flow_loss, *, x_t, t, v, x1, mask, ctx):
         cond = ctx["adapter_cond"]

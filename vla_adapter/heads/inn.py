@@ -4,6 +4,10 @@ Each block keeps one part of the vector and shifts the other by a network of the
 (and an optional conditioning vector): y_a = x_a, y_b = x_b + f(x_a, c). The inverse subtracts the same
 shift, so it is exact, and every Jacobian is unit-triangular: det = 1. The last layer of every f starts
 at zero, so the whole network is the identity at initialisation.
+
+Precision: both directions run in (at least) fp32 with autocast off, whatever the caller's autocast, and
+return the input's dtype. Under bf16 autocast the shifts would otherwise be bf16 (``index_add`` refuses to
+add them to an fp32 vector) and the inverse would no longer undo the forward map to fp32 accuracy.
 """
 
 from __future__ import annotations
@@ -84,16 +88,20 @@ class AdditiveCouplingINN(nn.Module):
         if x.dim() != 2 or x.shape[1] != self.dim:
             raise ValueError(f"AdditiveCouplingINN expects (B, {self.dim}), got {tuple(x.shape)}")
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:  # (B, dim) -> (B, dim)
+    def _couple(self, x: torch.Tensor, cond: torch.Tensor | None, sign: float) -> torch.Tensor:
+        """The blocks in order (sign +1, forward) or in reverse (sign -1, inverse), in fp32 or wider."""
         self._check(x)
-        for i in range(len(self.nets)):
-            _, shift = self._parts(i)
-            x = x.index_add(1, shift, self._shift(i, x, cond))
-        return x
+        dtype = torch.promote_types(x.dtype, torch.float32)
+        with torch.autocast(device_type=x.device.type, enabled=False):
+            z = x.to(dtype)  # (B, dim)
+            c = None if cond is None else cond.to(dtype)  # (B, cond_dim)
+            for i in range(len(self.nets)) if sign > 0 else reversed(range(len(self.nets))):
+                _, shift = self._parts(i)
+                z = z.index_add(1, shift, sign * self._shift(i, z, c))
+        return z.to(x.dtype)
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:  # (B, dim) -> (B, dim)
+        return self._couple(x, cond, 1.0)
 
     def inverse(self, y: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:  # (B, dim) -> (B, dim)
-        self._check(y)
-        for i in reversed(range(len(self.nets))):
-            _, shift = self._parts(i)
-            y = y.index_add(1, shift, -self._shift(i, y, cond))
-        return y
+        return self._couple(y, cond, -1.0)
