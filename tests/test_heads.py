@@ -5,6 +5,7 @@ import torch
 
 from vla_adapter.heads import HEADS, BackboneFeatures, make_head
 from vla_adapter.heads.flow import one_step_estimate
+from vla_adapter.heads.layers import tap_of_layer
 
 B, K, L, D, H, A, S = 4, 3, 6, 32, 4, 3, 2
 SMALL = {
@@ -87,6 +88,45 @@ def test_sampling_is_deterministic_given_noise(name):
     a2 = h.sample_actions(f, state, num_steps=3, noise=noise)
     assert torch.equal(a1, a2)
     assert not torch.allclose(a1, h.sample_actions(f, state, num_steps=3, noise=torch.randn(B, H, A)))
+
+
+@pytest.mark.parametrize("num_layers", [1, 2, 3, 4, 5, 6, 7, 12])
+@pytest.mark.parametrize("num_taps", [1, 2, 3, 4])
+def test_tap_of_layer_reads_the_deepest_tap(num_layers, num_taps):
+    taps = [tap_of_layer(i, num_layers, num_taps) for i in range(num_layers)]
+    assert taps[-1] == num_taps - 1 and (num_layers == 1 or taps[0] == 0)
+    assert taps == sorted(taps)  # shallow to deep
+    if num_layers >= num_taps:  # every tap read, by groups of consecutive layers as equal as they can be
+        sizes = [taps.count(k) for k in range(num_taps)]
+        assert min(sizes) >= 1 and max(sizes) - min(sizes) <= 1
+    else:  # each layer a different tap
+        assert len(set(taps)) == num_layers
+
+
+@pytest.mark.parametrize(
+    "name,options,read",
+    [
+        ("pi", {"num_layers": 1}, [2]),
+        ("pi", {"num_layers": 2}, [0, 2]),
+        ("pi", {"num_layers": 3}, [0, 1, 2]),
+        ("groot", {"num_blocks": 2}, [2]),  # one cross-attention block
+        ("groot", {"num_blocks": 4}, [0, 2]),  # two: the shallowest and the deepest tap
+        ("groot", {"num_blocks": 6}, [0, 1, 2]),
+        ("flow_inn", {}, [0, 2]),  # its velocity DiT has two cross-attention blocks
+        ("flow_inn", {"velocity_net": "pi", "velocity": {"width": 32, "num_layers": 2}}, [0, 2]),
+    ],
+)
+def test_velocity_reads_the_taps_it_maps(name, options, read):
+    """The velocity changes when a read tap's features change, and not when an unread tap's do."""
+    h = head(name, **options).eval()
+    f, state, x, t = features(), torch.randn(B, S), torch.randn(B, H, A), torch.rand(B)
+    with torch.no_grad():
+        ref = h.velocity(x, t, h.encode(f, state))
+        for k in range(K):
+            hidden = f.hidden.clone()
+            hidden[:, k] += torch.randn(B, L, D)
+            got = h.velocity(x, t, h.encode(BackboneFeatures(hidden, f.mask), state))
+            assert torch.allclose(got, ref) == (k not in read), f"tap {k}"
 
 
 def _count_calls(modules):
@@ -175,6 +215,8 @@ def test_bad_input():
         make_head("flow_inn", action_dim=A, horizon=H, feature_dim=D, velocity={"depth": 2})
     with pytest.raises(ValueError, match="num_heads"):
         make_head("groot", action_dim=A, horizon=H, feature_dim=D, width=30, num_heads=4)
+    with pytest.raises(ValueError, match="tap_of_layer needs.*layer=3, num_layers=3"):
+        tap_of_layer(3, 3, K)
     h = head("pi")
     f = features()
     with pytest.raises(ValueError, match=r"actions must be \(B, H, A\) = \(4, 4, 3\), got \(4, 4, 5\)"):

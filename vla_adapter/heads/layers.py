@@ -25,8 +25,21 @@ def sinusoidal_embedding(t: torch.Tensor, dim: int, min_period: float, max_perio
 
 
 def tap_of_layer(layer: int, num_layers: int, num_taps: int) -> int:
-    """Groups ``num_layers`` consecutive layers over ``num_taps`` backbone taps (shallow to deep)."""
-    return layer * num_taps // num_layers
+    """The backbone tap (0 = shallowest) that head layer ``layer`` of ``num_layers`` reads.
+
+    The first layer reads the shallowest tap and the last layer the deepest. With at least as many layers
+    as taps, consecutive layers are grouped over the taps (``layer * K // N``: every tap read, groups
+    differ by at most one layer). With fewer layers, they read taps spread from shallowest to deepest
+    (``layer * (K - 1) // (N - 1)``; one layer reads the deepest tap), so the deepest is never skipped.
+    """
+    if not 0 <= layer < num_layers or num_taps < 1:
+        got = f"layer={layer}, num_layers={num_layers}, num_taps={num_taps}"
+        raise ValueError(f"tap_of_layer needs 0 <= layer < num_layers and num_taps >= 1, got {got}")
+    if num_layers >= num_taps:
+        return layer * num_taps // num_layers
+    if num_layers == 1:
+        return num_taps - 1
+    return layer * (num_taps - 1) // (num_layers - 1)
 
 
 class MLP(nn.Sequential):
