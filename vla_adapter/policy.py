@@ -15,6 +15,10 @@ reload on top of the same base (the same tiny seed, or the same hub checkpoint).
 A batch / observation uses the dataset's keys: ``observation.images.<camera>`` (uint8 (B, H, W, 3) or
 float (B, 3, H, W) in [0, 1]), ``observation.state`` (B, S), ``task`` (list of B strings), and for
 training ``action`` (B, H, A) with optional ``action_is_pad`` (B, H) bool (LeRobot's name).
+
+A training batch of a frozen policy may carry the backbone's features instead of images and instructions
+(``features.hidden`` (B, K, L, D), ``features.mask`` (B, L); see ``vla_adapter.data.feature_cache``): the
+backbone is then skipped, and everything else (normalization, the head's loss) is the same.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ from vla_adapter import __version__
 from vla_adapter.backbones import VLMBackbone, build_backbone
 from vla_adapter.backbones.lora import apply_lora
 from vla_adapter.config import PolicyConfig
+from vla_adapter.data.feature_cache import FEATURES_HIDDEN, FEATURES_MASK
 from vla_adapter.data.normalize import Normalizer
 from vla_adapter.heads import BackboneFeatures, make_head
 
@@ -101,11 +106,35 @@ class VLAPolicy(nn.Module):
     # ---------------------------------------------------------------- inputs
     def _check_batch(self, batch: dict, *, training: bool) -> int:
         cfg = self.config
-        needed = list(cfg.image_keys) + [cfg.task_key] + ([cfg.state_key] if cfg.state_dim else [])
-        needed += [cfg.action_key] if training else []
+        cached = training and FEATURES_HIDDEN in batch  # precomputed backbone features instead of images
+        needed = [FEATURES_MASK] if cached else list(cfg.image_keys) + [cfg.task_key]
+        needed += ([cfg.state_key] if cfg.state_dim else []) + ([cfg.action_key] if training else [])
         missing = [k for k in needed if k not in batch]
         if missing:
             raise ValueError(f"batch is missing {missing}; it has {sorted(batch)}")
+        b = self._check_features(batch) if cached else self._check_observation(batch)
+        if cfg.state_dim:
+            _check_tensor(batch[cfg.state_key], (b, cfg.state_dim), cfg.state_key)
+        if training:
+            _check_tensor(batch[cfg.action_key], (b, cfg.horizon, cfg.action_dim), cfg.action_key)
+        return b
+
+    def _check_features(self, batch: dict) -> int:
+        if self.config.finetune != "frozen":
+            raise ValueError(
+                f"the batch carries cached backbone features, which are only valid for finetune='frozen' "
+                f"(this policy has {self.config.finetune!r}); give it images and instructions"
+            )
+        hidden, mask = batch[FEATURES_HIDDEN], batch[FEATURES_MASK]
+        k, d = len(self.config.layers), self.backbone.hidden_size
+        if hidden.dim() != 4 or (hidden.shape[1], hidden.shape[3]) != (k, d):
+            raise ValueError(f"{FEATURES_HIDDEN} must be (B, K={k}, L, D={d}), got {tuple(hidden.shape)}")
+        if tuple(mask.shape) != (hidden.shape[0], hidden.shape[2]):
+            raise ValueError(f"{FEATURES_MASK} must be (B, L) = {(hidden.shape[0], hidden.shape[2])}")
+        return hidden.shape[0]
+
+    def _check_observation(self, batch: dict) -> int:
+        cfg = self.config
         tasks = batch[cfg.task_key]
         if isinstance(tasks, str) or not all(isinstance(t, str) for t in tasks):
             raise ValueError(f"batch[{cfg.task_key!r}] must be a list of instruction strings")
@@ -114,10 +143,6 @@ class VLAPolicy(nn.Module):
             img = batch[key]
             if img.dim() != 4 or img.shape[0] != b or 3 not in (img.shape[1], img.shape[-1]):
                 raise ValueError(f"{key} must be (B={b}, H, W, 3) uint8 or (B, 3, H, W) float, got {tuple(img.shape)}")
-        if cfg.state_dim:
-            _check_tensor(batch[cfg.state_key], (b, cfg.state_dim), cfg.state_key)
-        if training:
-            _check_tensor(batch[cfg.action_key], (b, cfg.horizon, cfg.action_dim), cfg.action_key)
         return b
 
     def encode(self, batch: dict) -> BackboneFeatures:
@@ -150,7 +175,13 @@ class VLAPolicy(nn.Module):
         mask = None
         if "action_is_pad" in batch:
             mask = ~batch["action_is_pad"].to(self.device).bool()  # (B, H), True = real
-        features = self.encode(batch)
+        if FEATURES_HIDDEN in batch:  # a frozen backbone's features, computed once per frame (feature_cache.py)
+            head_dtype = next(self.head.parameters()).dtype
+            features = BackboneFeatures(
+                batch[FEATURES_HIDDEN].to(self.device, head_dtype), batch[FEATURES_MASK].to(self.device)
+            )
+        else:
+            features = self.encode(batch)
         # noise (B, H, A) / time (B,): optional training draws (the trainer seeds them per sample)
         return self.head.compute_loss(features, actions, self._state(batch), mask, noise=noise, time=time)
 
