@@ -22,10 +22,12 @@ import torch
 from tqdm.auto import tqdm
 
 from vla_adapter import checkpoint as ckpt
+from vla_adapter.data import feature_cache
 from vla_adapter.policy import VLAPolicy
 
 MIXED_PRECISION = ("auto", "no", "bf16")  # no fp16: its loss scaler would need saving for exact resumes
 TRACKERS = ("tensorboard", "wandb", "none")
+FEATURE_CACHE_DTYPES = tuple(feature_cache.DTYPES)  # storage of cached features
 
 
 @dataclass
@@ -49,6 +51,9 @@ class TrainConfig:
     num_workers: int = 0  # DataLoader workers
     resume: bool = False  # continue from the latest checkpoint in output_dir
     overwrite: bool = False  # delete another run's checkpoints in output_dir and start over
+    feature_cache: bool = True  # finetune='frozen' only: train on backbone features computed once per frame
+    feature_cache_dir: str = ""  # where feature caches live ("" = <output_dir>/feature_cache); keyed, safe to share
+    feature_cache_dtype: str = "float16"  # storage of cached hidden states: 'float16' | 'float32'
 
     def __post_init__(self):
         for name in ("max_steps", "batch_size", "grad_accum", "save_every", "keep_last", "log_every"):
@@ -62,6 +67,9 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.tracker must be one of {TRACKERS}, got {self.tracker!r}")
         if not 0 <= self.ema_decay < 1:
             raise ValueError(f"TrainConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
+        if self.feature_cache_dtype not in FEATURE_CACHE_DTYPES:
+            choices, got = FEATURE_CACHE_DTYPES, self.feature_cache_dtype
+            raise ValueError(f"TrainConfig.feature_cache_dtype must be one of {choices}, got {got!r}")
         if self.resume and self.overwrite:
             raise ValueError("choose one of --resume and --overwrite")
         self.betas = tuple(self.betas)
@@ -232,6 +240,8 @@ def train(policy: VLAPolicy, dataset, cfg: TrainConfig, collate_fn, *, accelerat
     model, optimizer = accelerator.prepare(policy, optimizer)
     data_rng = torch.Generator().manual_seed(cfg.seed)  # the loader's own: iter() draws nothing from the global RNG
     unwrapped: VLAPolicy = accelerator.unwrap_model(model)
+    if unwrapped.config.finetune == "frozen" and cfg.feature_cache:  # the head trains on stored features
+        dataset, collate_fn = feature_cache.training_data(unwrapped, dataset, collate_fn, cfg, accelerator)
     order = GlobalOrder(len(dataset), cfg.seed)
     loader = torch.utils.data.DataLoader(
         dataset,
