@@ -68,11 +68,15 @@ def test_padding_is_masked_out(name):
     assert torch.allclose(ref, got)
     torch.manual_seed(1)
     assert not torch.allclose(h.compute_loss(f, changed, state)["loss"], ref)
-    # (B, H, A) masks work too: masking one dim everywhere
+    # (B, H, A) masks work too: masking one dim everywhere (flow_inn takes per-step masks only, see below)
     dim_mask = torch.ones(B, H, A, dtype=torch.bool)
     dim_mask[..., -1] = False
     changed = actions.clone()
     changed[..., -1] = 1e3
+    if name == "flow_inn":
+        with pytest.raises(ValueError, match="per-step action mask"):
+            h.compute_loss(f, actions, state, dim_mask)
+        return
     torch.manual_seed(1)
     a = h.compute_loss(f, actions, state, dim_mask)["flow_loss"]
     torch.manual_seed(1)
@@ -177,6 +181,45 @@ def test_flow_inn_multistep_is_euler_then_adapter():
     # the adapter output lies on g⁻¹ of the sphere
     y = h.inn(got.reshape(B, -1), ctx["adapter_cond"])
     assert torch.allclose(y.norm(dim=-1), torch.ones(B), atol=1e-4)
+
+
+def test_flow_inn_takes_per_step_masks_only():
+    """One padded entry used to drop its chunk from the latent term silently (latent 0); now it is refused."""
+    h = head("flow_inn")
+    f, actions, state = features(), torch.randn(B, H, A), torch.randn(B, S)
+    entry = torch.ones(B, H, A, dtype=torch.bool)
+    entry[2, 1, 0] = False
+    with pytest.raises(ValueError, match=r"per-step action mask \(\(B, H\)"):
+        h.compute_loss(f, actions, state, entry)
+    step = torch.ones(B, H, dtype=torch.bool)
+    step[2, 1] = False
+    noise, t = torch.randn(B, H, A), torch.rand(B)
+    by_step = h.compute_loss(f, actions, state, step, noise=noise, time=t)
+    for per_step in (step[..., None], step[..., None].expand(B, H, A)):  # the same mask as (B, H, 1|A)
+        got = h.compute_loss(f, actions, state, per_step, noise=noise, time=t)
+        assert all(torch.equal(got[k], by_step[k]) for k in by_step)
+
+
+def test_flow_inn_latent_term_is_over_unpadded_chunks():
+    """Known answer: with chunk 1 padded, every term of the other chunks is what they give alone, unmasked."""
+    h = head("flow_inn")
+    with torch.no_grad():
+        for net in h.inn.nets:  # a non-trivial adapter
+            net[-1].weight.normal_(std=0.3)
+    f, actions, state = features(), torch.randn(B, H, A), torch.randn(B, S)
+    noise, t = torch.randn(B, H, A), torch.rand(B)
+    mask = torch.ones(B, H, dtype=torch.bool)
+    mask[1, -1] = False
+    got = h.compute_loss(f, actions, state, mask, noise=noise, time=t)
+    keep = torch.tensor([0, 2, 3])
+    alone = h.compute_loss(
+        BackboneFeatures(f.hidden[keep], f.mask[keep]), actions[keep], state[keep], noise=noise[keep], time=t[keep]
+    )
+    assert got["latent_loss"] > 1e-3
+    assert torch.allclose(got["latent_loss"], alone["latent_loss"], rtol=1e-5)
+    all_padded = mask.clone()
+    all_padded[:, -1] = False
+    assert h.compute_loss(f, actions, state, all_padded, noise=noise, time=t)["latent_loss"] == 0
 
 
 @pytest.mark.parametrize(

@@ -10,8 +10,12 @@ Loss: ||x_pre - x1||² + ||ỹ - g(x1)||² + alpha * L_FM. The INN acts on the f
 With N > 1 steps, Euler runs to t = (N-1)/N, the one-step estimate from there equals the last Euler
 step, and the adapter is applied to the result.
 
-Masking: the data-space and flow terms are masked per entry; the latent term mixes all entries of a
-chunk, so it is averaged over the chunks that have no padding (documented choice).
+Masking: the data-space and flow terms are masked per entry. The latent term compares whole chunks
+(g mixes every entry), so it is averaged over the chunks with no padded step; a batch whose chunks all
+have padding has a latent term of 0. Action masks must therefore be per step: (B, H), or (B, H, A) equal
+along A. A mask that pads some dims of a step is refused with a ValueError: such a chunk has no latent
+target (g would mix its padded dims into its real ones), and at inference the head could not keep its
+untrained padded dims out of the adapter either.
 """
 
 from __future__ import annotations
@@ -89,6 +93,16 @@ class FlowINNHead(FlowMatchingHead):
             partition=config.inn_partition,
         )
 
+    def compute_loss(self, features, actions, state=None, action_mask=None, noise=None, time=None):
+        if action_mask is not None and action_mask.dim() == 3:
+            m = action_mask.bool()  # (B, H, A|1)
+            if (m != m[..., :1]).any():
+                raise ValueError(
+                    "flow_inn needs a per-step action mask ((B, H), or (B, H, A) equal along A): its adapter mixes "
+                    "every entry of a chunk, so dims padded within a step have no latent target; pad whole steps"
+                )
+        return super().compute_loss(features, actions, state, action_mask, noise=noise, time=time)
+
     def encode(self, features, state):
         ctx = super().encode(features, state)
         ctx["adapter_cond"] = self.adapter_cond(features.pooled(-1)) if self.adapter_cond is not None else None
@@ -113,7 +127,7 @@ class FlowINNHead(FlowMatchingHead):
         x_pre, y_sphere = self.adapt(x_hat, cond)
         recon = masked_mse(x_pre, x1, mask)
         y1 = self.inn(x1.reshape(x1.shape[0], -1), cond)  # (B, H*A)
-        full = (mask.flatten(1).min(dim=1).values > 0).to(y1.dtype)[:, None].expand_as(y1)  # chunks without padding
+        full = (mask.flatten(1).min(dim=1).values > 0).to(y1.dtype)[:, None].expand_as(y1)  # (B, H*A): unpadded chunks
         latent = masked_mse(y_sphere, y1, full)
         loss = recon + latent + self.config.alpha * flow_loss
         return {
