@@ -111,8 +111,9 @@ def test_cached_loss_equals_the_backbone_loss(base_config, tmp_path):
     # fp32: the same computation in other batch compositions; only float summation order differs
     assert abs(losses["float32"].item() - reference.item()) <= 1e-5 * abs(reference.item())
     # fp16: 11 significant bits, a relative rounding of <= 2^-11 = 4.9e-4 per feature; the head normalizes
-    # each tap, so the loss moves by about that much. 5e-3 leaves 10x room; the rounding alone explains it:
-    assert abs(losses["float16"].item() - reference.item()) <= 5e-3 * abs(reference.item())
+    # each tap, so the loss moves by at most about that much (here ~3e-7); 1e-3 = 2x that bound. And the
+    # rounding alone explains the difference:
+    assert abs(losses["float16"].item() - reference.item()) <= 1e-3 * abs(reference.item())
     assert abs(losses["float16"].item() - rounded_loss.item()) <= 1e-5 * abs(reference.item())
 
     full = train_tiny.make_policy(finetune="full")
@@ -195,7 +196,7 @@ def test_a_lerobot_folder_is_keyed_by_its_files_and_read_without_images(base_con
     assert len({first.path, regenerated.path, renamed.path}) == 3
 
 
-def test_a_broken_or_killed_build_leaves_nothing_that_reads_as_a_cache(base_config, tmp_path):
+def test_a_failed_build_leaves_nothing_and_a_damaged_cache_is_recomputed(base_config, tmp_path):
     policy = frozen(base_config)
     with pytest.raises(RuntimeError, match="frame 6 cannot be read"):
         build(policy, Frames(n=8, fail_at=6), tmp_path)  # fails after a batch was written
@@ -206,7 +207,10 @@ def test_a_broken_or_killed_build_leaves_nothing_that_reads_as_a_cache(base_conf
     repaired = build(policy, Frames(n=8), tmp_path)
     assert repaired.computed and repaired.path == path and len(repaired.mask) == 8
 
-    # SIGKILL mid-way: the temporary folder stays, no cache appears, the next build removes it and computes
+
+@pytest.mark.slow
+def test_a_build_killed_mid_way_leaves_no_cache(base_config, tmp_path):
+    """SIGKILL: the temporary folder stays, no cache appears; the next build removes it and computes."""
     script = (
         "import sys; sys.path.insert(0, 'tests'); import test_feature_cache as t, train_tiny as tt;"
         f"t.build(tt.make_policy(finetune='frozen'), t.Frames(n=40, delay=0.2), {str(tmp_path / 'killed')!r})"
