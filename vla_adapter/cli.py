@@ -41,6 +41,7 @@ def _generate(args) -> int:
         gen = generate(
             args.suite, args.episodes_per_task, args.out, tasks=tasks, resolution=args.resolution, seed=args.seed,
             noise=args.noise, max_attempts=args.max_attempts, fast_render=args.fast_render,
+            cameras=[f"observation.images.{c}" for c in args.cameras.split(",") if c] if args.cameras else None,
         )  # fmt: skip
     except (ValueError, KeyError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -135,6 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--noise", type=float, default=0.0, help="Meta-World: std of Gaussian noise on expert actions")
     p.add_argument("--max-attempts", type=int, default=None, help="attempts per task (default 3 * episodes + 5)")
     p.add_argument("--fast-render", action="store_true", help="no MSAA/shadows/reflections: faster, pixels differ")
+    p.add_argument("--cameras", default=None, help="LIBERO: comma-separated cameras to store (default image,wrist_image)")
     p.set_defaults(func=_generate)
     p = sub.add_parser("eval", help="closed-loop success and latency of a checkpoint at several step counts")
     p.add_argument("--checkpoint", required=True, help="a folder written by VLAPolicy.save_pretrained")

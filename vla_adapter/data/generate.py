@@ -5,7 +5,7 @@
 
 LIBERO (``libero_object``): the scripted expert of ``envs/libero_expert.py`` from the benchmark's init
 states, cycled (attempt k of a task uses init state (seed + k) mod 50), after the 10 no-op settling
-steps; frames of both cameras at ``resolution`` rotated 180 degrees (see ``envs/libero.py``), the 8-d
+steps; frames of the cameras asked for (default both) at ``resolution`` rotated 180 degrees (see ``envs/libero.py``), the 8-d
 state, the 7-d action, the instruction, and the privileged ``observation.environment_state`` (target
 object pos + xyzw quat, basket pos + quat: 14-d). Meta-World: attempt k of a task uses the MT1
 benchmark's goal/object positions k mod 50 (drawn with ``seed``), the benchmark's expert with optional
@@ -52,12 +52,11 @@ def parse_suite(suite: str, tasks: list[int] | None) -> tuple[str, list]:
     return kind, task_list
 
 
-def _libero_features(resolution: int) -> dict:
+def _libero_features(resolution: int, cameras: list[str]) -> dict:
     img = {"dtype": "image", "shape": [resolution, resolution, 3], "names": ["height", "width", "channel"]}
     pose = ["x", "y", "z", "qx", "qy", "qz", "qw"]
     return {
-        "observation.images.image": img,
-        "observation.images.wrist_image": dict(img),
+        **{key: dict(img) for key in cameras},
         "observation.state": {
             "dtype": "float32", "shape": [8],
             "names": ["eef_x", "eef_y", "eef_z", "eef_axis_angle_x", "eef_axis_angle_y", "eef_axis_angle_z",
@@ -131,13 +130,15 @@ def _libero_attempts(
     first_attempt: int,
     need: int,
     max_attempts: int,
+    cameras: list[str] | None = None,
 ):
     """Expert attempts on one LIBERO task, one env for all of them: yields (meta, frames or None, success, s)."""
     from vla_adapter.envs.libero import LiberoEnv
     from vla_adapter.envs.libero_expert import LiberoObjectExpert
 
     t0 = time.perf_counter()  # the first attempt's time includes building the env, as before
-    env, expert = LiberoEnv(suite, task, resolution, fast_render=fast_render), LiberoObjectExpert()
+    env = LiberoEnv(suite, task, resolution, fast_render=fast_render, cameras=cameras)
+    expert = LiberoObjectExpert()
     try:
         attempt, kept = first_attempt, 0
         while kept < need and attempt < max_attempts:
@@ -181,6 +182,7 @@ def generate(
     max_attempts: int | None = None,
     fast_render: bool = False,
     progress: bool = True,
+    cameras: list[str] | None = None,
 ) -> dict:
     """Writes (or continues) the dataset at ``out``; returns the content of meta/generation.json."""
     if episodes_per_task < 1:
@@ -193,14 +195,17 @@ def generate(
     max_attempts = max_attempts or 3 * episodes_per_task + 5
     out = Path(out)
     if kind == "libero":
-        from vla_adapter.envs.libero import CONTROL_HZ
+        from vla_adapter.envs.libero import CONTROL_HZ, check_cameras
 
-        fps, features, robot = CONTROL_HZ, _libero_features(resolution), "panda"
+        cameras = check_cameras(cameras)
+        fps, features, robot = CONTROL_HZ, _libero_features(resolution, cameras), "panda"
     else:
         fps, features, robot = 80, _metaworld_features(resolution), "sawyer"  # Meta-World dt = 0.0125 s
     gen_path = out / GENERATION_FILE
     gen = json.loads(gen_path.read_text()) if gen_path.is_file() else {}
     args = {"suite": suite, "resolution": resolution, "seed": seed, "noise": noise}
+    if kind == "libero" and cameras != check_cameras(None):  # (datasets with both cameras keep their old args)
+        args["cameras"] = cameras
     if gen and gen.get("args") != args:
         raise ValueError(f"{out} was generated with {gen.get('args')}; rerun with those arguments or use a new --out")
     writer = LeRobotWriter(out, fps=fps, features=features, robot_type=robot)
@@ -250,7 +255,7 @@ def generate(
             rec = per_task[str(task)]
             rec["instruction"] = get_task(suite, task).instruction
             need = episodes_per_task - len(kept[str(task)])
-            return suite, task, resolution, fast_render, seed, rec["attempts"], need, max_attempts
+            return suite, task, resolution, fast_render, seed, rec["attempts"], need, max_attempts, cameras
 
         workers = _libero_workers(len(pending), episodes_per_task, resolution)
         if workers == 1:

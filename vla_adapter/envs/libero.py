@@ -35,6 +35,16 @@ CAMERAS = {"observation.images.image": "agentview", "observation.images.wrist_im
 STATE_KEY, STATE_DIM, ACTION_DIM = "observation.state", 8, 7  # eef pos (3) + axis-angle (3) + gripper qpos (2)
 
 
+def check_cameras(cameras: list[str] | None) -> list[str]:
+    """The dataset camera keys to render, in CAMERAS order; one-line error for an unknown key."""
+    if cameras is None:
+        return list(CAMERAS)
+    bad = [c for c in cameras if c not in CAMERAS]
+    if bad or not cameras:
+        raise ValueError(f"LIBERO cameras must be a non-empty subset of {list(CAMERAS)}, got {list(cameras)}")
+    return [c for c in CAMERAS if c in cameras]
+
+
 def rotate_180(img: np.ndarray) -> np.ndarray:
     """(H, W, 3) -> (H, W, 3), the stored orientation (see IMAGE_ROTATION_DEG)."""
     return np.ascontiguousarray(img[::-1, ::-1])
@@ -125,10 +135,21 @@ def get_task(suite: str, task_id: int) -> LiberoTask:
 class LiberoEnv:
     """One LIBERO task. ``resolution=None`` builds it without cameras (fast rollouts, no images)."""
 
-    def __init__(self, suite: str, task_id: int, resolution: int | None = 128, fast_render: bool = False):
-        """``fast_render``: no MSAA, reflections or shadows (~2-3x faster on software GL; pixels differ)."""
+    def __init__(
+        self,
+        suite: str,
+        task_id: int,
+        resolution: int | None = 128,
+        fast_render: bool = False,
+        cameras: list[str] | None = None,
+    ):
+        """``fast_render``: no MSAA, reflections or shadows (~2-3x faster on software GL; pixels differ).
+        ``cameras``: the dataset keys to render (default both, see CAMERAS). A render costs the same at any
+        resolution on software GL (~60 ms: ~300k visual triangles), so rendering only the cameras a policy
+        reads is what saves time."""
         self.task = get_task(suite, task_id)
         self.resolution = resolution
+        self.cameras = check_cameras(cameras)
         self.max_steps = SUITE_MAX_STEPS[suite]
         from libero.libero.envs.env_wrapper import ControlEnv
 
@@ -194,8 +215,8 @@ class LiberoEnv:
         state = np.concatenate([o["robot0_eef_pos"], quat2axisangle(o["robot0_eef_quat"]), o["robot0_gripper_qpos"]])
         obs = {STATE_KEY: state.astype(np.float32), "task": self.task.instruction}
         if self.resolution is not None and render:
-            for key, cam in CAMERAS.items():
-                obs[key] = rotate_180(self.render(cam))
+            for key in self.cameras:
+                obs[key] = rotate_180(self.render(CAMERAS[key]))
         return obs
 
     def object_names(self) -> list[str]:

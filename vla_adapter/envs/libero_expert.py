@@ -6,6 +6,13 @@ carry over the basket, lower, open, retreat. The choices that matter (found on a
 the grasp height by object kind (flat boxes at the floor, cans at their centre, bottles and cartons
 4.5 cm below their top) and the hand's yaw and offset along the object, chosen so that the hand
 (about +-10.5 cm along the finger axis) does not land on a neighbouring object.
+
+The phase (approach, descend, close, lift, carry, lower, open, retreat) is recomputed at every step from
+what a policy observes: the hand's pose, the finger opening, the object's and the basket's poses. There
+are no step counters and no quantities remembered from an earlier phase (the grasp plan is fixed per
+episode from the initial scene, relative to the object). An earlier version counted steps (close 15,
+open 12, a 40-step descent timeout the hand hit on every bottle); its demonstrations gave the same
+observation different actions, and a state-only regression fitted to them failed the bottles and cartons.
 """
 
 from __future__ import annotations
@@ -20,7 +27,13 @@ RIM_CLEARANCE = 0.03  # lift until the object's bottom is this far above the rim
 HAND_HALF_LENGTH = 0.105  # the Panda hand spans +-10.5 cm along the finger (closing) axis
 HAND_HALF_WIDTH = 0.035
 MAX_GRASP_WIDTH = 0.065  # the fingers open to 8 cm
-CLOSE_STEPS, OPEN_STEPS, RETREAT_STEPS = 15, 12, 8
+APPROACH_HEIGHT = 0.10  # the hand turns and aligns this far above the grasp point, then descends
+GRIP_OPEN, GRIP_EMPTY = 0.075, 0.005  # finger opening (m): above = open, below = closed on nothing
+FINGER_STOP = 0.0005  # the fingers have stopped closing when the opening changes less than this in a step
+OVER_BASKET = 0.02  # lower once the object is this close (xy) to the basket centre
+CARRY_BOTTOM_Z = BASKET_RIM_Z + RIM_CLEARANCE + 0.01  # the object's bottom while carrying
+LOWER_BOTTOM_Z = 0.06  # lower the object's bottom towards this height (the check fires on the way)
+RETREAT_HEIGHT = 0.12  # done once the open hand is this far above the object's origin
 POS_GAIN, ROT_GAIN = 30.0, 4.0  # action per metre / per radian of error (a = 1 moves ~1.25 cm per step)
 
 
@@ -75,11 +88,13 @@ class LiberoObjectExpert:
         pos = env.raw_obs[f"{self.target}_pos"]
         self.bottom_offset = pos[2] - bottom  # object origin above its bottom
         self.grasp_xy, self.yaw = self._choose_grasp(env, pts, grasp_z)
-        self.grasp_z = grasp_z
-        self.grasp_offset_z = grasp_z - pos[2]
+        self.grasp_rel = np.array([*self.grasp_xy, grasp_z]) - pos  # the grasp point relative to the object
+        # the fingers touch bottle shoulders and can rims ~1 cm above the grasp point (the hand stalls): close
+        # from there; flat boxes need the fingers at the floor
+        self.grasp_tol_z = 0.015 if height >= 0.03 else 0.006
         r0 = Rotation.from_quat(env.raw_obs["robot0_eef_quat"])  # xyzw; the hand points down at reset
         self.base_rot = r0
-        self.phase, self.count, self.done = "above", 0, False
+        self.phase, self.done, self.prev_width = "above", False, None
 
     def _choose_grasp(self, env: LiberoEnv, pts: np.ndarray, grasp_z: float) -> tuple[np.ndarray, float]:
         """The (xy, yaw) with the most clearance to the neighbours that reach the hand's height."""
@@ -122,49 +137,56 @@ class LiberoObjectExpert:
         return a, float(np.linalg.norm(err))
 
     def act(self, env: LiberoEnv) -> np.ndarray:
+        """The action for the current observation. The phase is a function of what the policy observes (hand
+        pose, finger opening, object and basket poses; the grasp plan is fixed per episode from the initial
+        scene), so a memoryless policy can imitate it: no step counters, no remembered quantities."""
         o = env.raw_obs
-        obj = o[f"{self.target}_pos"]
-        eef = o["robot0_eef_pos"]
-        basket = o[f"{self.basket}_pos"]
-        self.count += 1
-        if self.phase == "above":
-            a, e = self._move(env, np.array([*self.grasp_xy, self.grasp_z + 0.10]), -1.0)
-            rot_ok = (self._target_rot() * Rotation.from_quat(o["robot0_eef_quat"]).inv()).magnitude() < 0.05
-            if e < 0.01 and rot_ok:
-                self.phase, self.count = "descend", 0
-        elif self.phase == "descend":
-            a, e = self._move(env, np.array([*self.grasp_xy, self.grasp_z]), -1.0)
-            if e < 0.006 or self.count > 40:
-                self.phase, self.count = "close", 0
-        elif self.phase == "close":
-            a, _ = self._move(env, np.array([*self.grasp_xy, self.grasp_z]), 1.0)
-            if self.count >= CLOSE_STEPS:
-                self.phase, self.count = "lift", 0
-                self.hold = eef - obj  # hand relative to the object, once grasped
-        elif self.phase == "lift":
-            lift_z = eef[2] + (BASKET_RIM_Z + RIM_CLEARANCE - (obj[2] - self.bottom_offset)) + 0.01
-            a, _ = self._move(env, np.array([eef[0], eef[1], lift_z]), 1.0)
-            if obj[2] - self.bottom_offset > BASKET_RIM_Z + RIM_CLEARANCE:
-                self.phase, self.count = "carry", 0
-                self.carry_z = eef[2]
-        elif self.phase == "carry":
-            goal = np.array([basket[0] + self.hold[0], basket[1] + self.hold[1], self.carry_z])
-            a, e = self._move(env, goal, 1.0)
-            if np.linalg.norm((obj - basket)[:2]) < 0.015:
-                self.phase, self.count = "lower", 0
-        elif self.phase == "lower":
-            goal = np.array([basket[0] + self.hold[0], basket[1] + self.hold[1], 0.06 + self.bottom_offset])
-            goal[2] += self.hold[2]
-            a, e = self._move(env, goal, 1.0)
-            if obj[2] - self.bottom_offset < 0.07 or self.count > 40:
-                self.phase, self.count = "open", 0
-        elif self.phase == "open":
-            a, _ = self._move(env, eef.copy(), -1.0)
-            a[:3] = 0.0
-            if self.count >= OPEN_STEPS:
-                self.phase, self.count = "retreat", 0
-        else:  # retreat
-            a, _ = self._move(env, np.array([eef[0], eef[1], eef[2] + 0.05]), -1.0)
-            if self.count >= RETREAT_STEPS:
-                self.done = True
+        obj, eef, basket = o[f"{self.target}_pos"], o["robot0_eef_pos"], o[f"{self.basket}_pos"]
+        q = o["robot0_gripper_qpos"]
+        width = float(q[0] - q[1])  # finger opening: ~0.08 open, the object's width when closed on it
+        # expert-only memory: whether the fingers stopped closing (the policy reads it from the width)
+        stopped = self.prev_width is not None and abs(width - self.prev_width) < FINGER_STOP
+        self.prev_width = width
+        bottom = obj[2] - self.bottom_offset  # the object's lowest point, world z
+        grasp = obj + self.grasp_rel  # the grasp point moves with the object
+        held = GRIP_EMPTY < width < GRIP_OPEN and np.linalg.norm((eef - obj)[:2]) < 0.04 and eef[2] - obj[2] < 0.12
+        rot_ok = (self._target_rot() * Rotation.from_quat(o["robot0_eef_quat"]).inv()).magnitude() < 0.05
+        at_grasp = (
+            np.linalg.norm((grasp - eef)[:2]) < 0.008 and abs(grasp[2] - eef[2]) < self.grasp_tol_z and rot_ok
+        )
+        if env.env.env._check_success():  # inside the basket: open, then retreat upwards
+            if held:
+                self.phase = "open"
+                a, _ = self._move(env, eef.copy(), -1.0)
+                a[:3] = 0.0
+            else:
+                self.phase = "retreat"
+                a, _ = self._move(env, np.array([eef[0], eef[1], eef[2] + 0.05]), -1.0)
+                if width < GRIP_OPEN:
+                    a[:3] = 0.0  # still opening
+                self.done = width >= GRIP_OPEN and eef[2] - obj[2] > RETREAT_HEIGHT
+        elif held and (stopped or not at_grasp):  # carry: lift over the rim, across, down into the basket
+            hold = eef - obj  # hand relative to the object
+            over = np.linalg.norm((obj - basket)[:2]) < OVER_BASKET
+            if over:
+                self.phase = "lower"
+                goal = np.array([basket[0] + hold[0], basket[1] + hold[1], eef[2] + (LOWER_BOTTOM_Z - bottom)])
+            elif bottom < BASKET_RIM_Z + RIM_CLEARANCE:
+                self.phase = "lift"
+                goal = np.array([eef[0], eef[1], eef[2] + (BASKET_RIM_Z + RIM_CLEARANCE + 0.01 - bottom)])
+            else:
+                self.phase = "carry"
+                goal = np.array([basket[0] + hold[0], basket[1] + hold[1], eef[2] + (CARRY_BOTTOM_Z - bottom)])
+            a, _ = self._move(env, goal, 1.0)
+        elif at_grasp:  # close on the object, holding the hand still
+            self.phase = "close"
+            a, _ = self._move(env, grasp, 1.0)
+        else:  # approach, gripper open: above the grasp point, turned to the grasp yaw, then down
+            xy_err = np.linalg.norm((grasp - eef)[:2])
+            if xy_err < 0.01 and rot_ok:
+                self.phase = "descend"
+                a, _ = self._move(env, grasp, -1.0)
+            else:
+                self.phase = "above"
+                a, _ = self._move(env, np.array([grasp[0], grasp[1], grasp[2] + APPROACH_HEIGHT]), -1.0)
         return a
