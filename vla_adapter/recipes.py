@@ -47,13 +47,18 @@ class DataConfig:
                 f"{self.episodes_per_task}, {self.resolution}"
             )
 
-    def embedded_path(self) -> Path:
+    def embedded_path(self, cameras: list[str] | None = None) -> Path:
         root = Path(self.cache_dir)
         root = root if root.is_absolute() else PROJECT_ROOT / root
         tasks = "all" if self.tasks is None else "-".join(map(str, self.tasks))
         render = "_fast" if self.fast_render else ""
         name = f"{self.suite.replace(':', '_').replace(',', '+')}_t{tasks}_e{self.episodes_per_task}_r{self.resolution}"
         name += render
+        if cameras is not None and self.suite.startswith("libero"):
+            from vla_adapter.envs.libero import CAMERAS
+
+            if list(cameras) != list(CAMERAS):  # the policy reads fewer cameras: only those are rendered
+                name += "_c-" + "+".join(c.rsplit(".", 1)[-1] for c in cameras)
         return root / name
 
 
@@ -220,10 +225,12 @@ def load_data(cfg: RecipeConfig):
         if not local.exists() and (local.is_absolute() or root.startswith(".") or root.count("/") != 1):
             raise FileNotFoundError(f"dataset {root!r} not found (give a LeRobot dataset folder or a hub id)")
     else:
-        root = data.embedded_path()
+        cameras = pol.image_keys if data.suite.startswith("libero") else None  # render only what the policy reads
+        root = data.embedded_path(cameras)
         with PartialState().main_process_first():
             generate(data.suite, data.episodes_per_task, root, tasks=data.tasks, resolution=data.resolution,
-                     seed=pol.seed, fast_render=data.fast_render, progress=PartialState().is_main_process)  # fmt: skip
+                     seed=pol.seed, fast_render=data.fast_render, progress=PartialState().is_main_process,
+                     cameras=cameras)  # fmt: skip
     ds = LeRobotDataset(root)
     state_keys = [STATE] + ([OBJECT_STATE] if data.append_object_state else [])
     stats, binary = compute_stats(ds, keys=[ACTION, *state_keys])
