@@ -72,8 +72,11 @@ def _eval(args) -> int:
         if not Path(args.checkpoint).is_dir():
             raise FileNotFoundError(f"checkpoint directory {args.checkpoint!r} does not exist")
         from vla_adapter.evaluate import evaluate, parse_eval_suite, summarize, write_tables
+        from vla_adapter.learning_curve import run_checkpoints
 
         parse_eval_suite(args.suite, tasks)  # unknown suite / task: before the policy loads
+        if not (Path(args.checkpoint) / "config.json").is_file() and run_checkpoints(args.checkpoint):
+            return _eval_run(args, tasks, steps)
         evaluate(
             args.checkpoint, args.suite, tasks, args.episodes_per_task, steps=steps or [], out_dir=args.out,
             seed=args.seed, video=args.video, fast_render=not args.full_render, resolution=args.resolution,
@@ -86,6 +89,29 @@ def _eval(args) -> int:
     md, csv_path = write_tables(rows, args.out)
     print(md.read_text(), end="")
     print(f"wrote {Path(args.out) / 'episodes.jsonl'}, {md}, {csv_path}")
+    return 0
+
+
+def _eval_run(args, tasks, steps) -> int:
+    """Every checkpoint of a run on the same episodes: the learning curve (see learning_curve.py)."""
+    from pathlib import Path
+
+    from vla_adapter.evaluate import evaluate, summarize
+    from vla_adapter.learning_curve import run_checkpoints, write_curve
+
+    rows = []
+    for train_step, policy_dir in run_checkpoints(args.checkpoint):
+        out = Path(args.out) / f"step-{train_step:06d}"
+        print(f"checkpoint step {train_step}: {policy_dir}")
+        evaluate(
+            policy_dir, args.suite, tasks, args.episodes_per_task, steps=steps or [], out_dir=out, seed=args.seed,
+            video=args.video, fast_render=not args.full_render, resolution=args.resolution, max_steps=args.max_steps,
+            device=args.device, first_episode=args.first_episode,
+        )  # fmt: skip
+        rows += [{**r, "train_step": train_step} for r in summarize(out)]
+    md, csv_path, png = write_curve(rows, args.out)
+    print(md.read_text(), end="")
+    print(f"wrote {md}, {csv_path}, {png}")
     return 0
 
 
@@ -136,10 +162,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--noise", type=float, default=0.0, help="Meta-World: std of Gaussian noise on expert actions")
     p.add_argument("--max-attempts", type=int, default=None, help="attempts per task (default 3 * episodes + 5)")
     p.add_argument("--fast-render", action="store_true", help="no MSAA/shadows/reflections: faster, pixels differ")
-    p.add_argument("--cameras", default=None, help="LIBERO: comma-separated cameras to store (default image,wrist_image)")
+    p.add_argument("--cameras", default=None, help="LIBERO: cameras to store, e.g. image (default: image,wrist_image)")
     p.set_defaults(func=_generate)
     p = sub.add_parser("eval", help="closed-loop success and latency of a checkpoint at several step counts")
-    p.add_argument("--checkpoint", required=True, help="a folder written by VLAPolicy.save_pretrained")
+    p.add_argument(
+        "--checkpoint", required=True,
+        help="a folder written by VLAPolicy.save_pretrained, or a run's checkpoints/ (every step: a learning curve)",
+    )  # fmt: skip
     p.add_argument("--suite", required=True, help="a LIBERO suite (libero_object) or metaworld:<task>[,<task>...]")
     p.add_argument("--tasks", default=None, help="comma-separated task ids (default: all tasks of the suite)")
     p.add_argument("--episodes-per-task", type=int, required=True, help="episodes per task and step count")

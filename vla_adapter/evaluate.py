@@ -83,11 +83,11 @@ def parse_eval_suite(suite: str, tasks: list[int] | None) -> tuple[str, list]:
     return parse_suite(suite, tasks)
 
 
-def _make_env(kind: str, suite: str, task, resolution: int, seed: int, fast_render: bool):
-    if kind == "libero":
+def _make_env(kind: str, suite: str, task, resolution: int, seed: int, fast_render: bool, cameras: list[str]):
+    if kind == "libero":  # renders only the cameras the policy reads
         from vla_adapter.envs.libero import LiberoEnv
 
-        return LiberoEnv(suite, task, resolution, fast_render=fast_render)
+        return LiberoEnv(suite, task, resolution, fast_render=fast_render, cameras=cameras)
     from vla_adapter.envs.metaworld import MetaWorldEnv
 
     return MetaWorldEnv(task, seed=seed, resolution=resolution or None, fast_render=fast_render)
@@ -249,7 +249,7 @@ def evaluate(
                     if env is not None:
                         env.close()
                     env, env_task = None, None
-                    env, env_task = _make_env(kind, suite, task, resolution, seed, fast_render), task
+                    env, env_task = _make_env(kind, suite, task, resolution, seed, fast_render, cfg.image_keys), task
                 limit = max_steps or env.max_steps
                 rec["max_steps"] = limit
                 torch.manual_seed(seed * 100_003 + i)  # the heads' noise, reproducible per episode
