@@ -27,8 +27,13 @@ def weights(step_dir: Path) -> dict[str, torch.Tensor]:
 
 
 def test_few_steps_write_loadable_checkpoints(tmp_path):
-    last = train_tiny.run(str(tmp_path), {"max_steps": 4, "save_every": 1, "keep_last": 2}, finetune="frozen")
+    last = train_tiny.run(
+        str(tmp_path), {"max_steps": 4, "save_every": 1, "keep_last": 2, "log_every": 2}, finetune="frozen"
+    )
     names = sorted(p.name for p in (tmp_path / "checkpoints").iterdir())
+    rows = (tmp_path / "logs" / "loss.csv").read_text().splitlines()  # the loss curve, beside TensorBoard's logs
+    assert rows[0] == "step,loss,lr" and [r.split(",")[0] for r in rows[1:]] == ["2", "4"]
+    assert (tmp_path / "logs" / "loss.png").read_bytes()[:4] == b"\x89PNG"
     assert names == ["step-000003", "step-000004"] and last.name == "step-000004"
     state = json.loads((last / "state.json").read_text())
     assert state["step"] == 4 and state["samples_seen"] == 16 and state["global_batch"] == 4

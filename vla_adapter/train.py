@@ -351,9 +351,13 @@ def train(policy: VLAPolicy, dataset, cfg: TrainConfig, collate_fn, *, accelerat
                 },
                 step=done,
             )
+        if is_main and (done % cfg.log_every == 0 or done == cfg.max_steps):
+            log_loss(Path(cfg.output_dir) / "logs", done, loss_value, lr)
         if done % cfg.save_every == 0 or done == cfg.max_steps:
             latest = last = save(done, loss_value)
     bar.close()
+    if is_main and not start_step >= cfg.max_steps:
+        plot_loss(Path(cfg.output_dir) / "logs")
     if cfg.tracker != "none":
         accelerator.end_training()
     finished_before = start_step >= cfg.max_steps  # resumed a run that had already reached max_steps
@@ -361,6 +365,48 @@ def train(policy: VLAPolicy, dataset, cfg: TrainConfig, collate_fn, *, accelerat
         done_text = f"already trained to step {start_step}" if finished_before else f"final loss {loss_value:.4f}"
         print(f"{done_text}; checkpoint: {last / 'policy'}; logs: {Path(cfg.output_dir) / 'logs'}")
     return last
+
+
+LOSS_FILE, LOSS_PLOT = "loss.csv", "loss.png"
+
+
+def log_loss(logs: Path, step: int, loss: float, lr: float) -> None:
+    """One line of ``logs/loss.csv`` (step, loss, lr), whatever the tracker; a resumed run appends."""
+    logs.mkdir(parents=True, exist_ok=True)
+    path = logs / LOSS_FILE
+    new = not path.is_file()
+    with path.open("a") as f:
+        f.write(("step,loss,lr\n" if new else "") + f"{step},{loss:.6g},{lr:.6g}\n")
+
+
+def plot_loss(logs: Path) -> Path | None:
+    """``logs/loss.png`` from ``logs/loss.csv`` (the last value logged for a step wins: a run killed and resumed
+    logs its steps after the checkpoint twice)."""
+    path = logs / LOSS_FILE
+    if not path.is_file():
+        return None
+    points = {}
+    for line in path.read_text().splitlines()[1:]:
+        parts = line.split(",")
+        if len(parts) == 3:
+            points[int(parts[0])] = float(parts[1])
+    if not points:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = sorted(points)
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(steps, [points[s] for s in steps])
+    ax.set(xlabel="optimizer step", ylabel="training loss", yscale="log", title="training loss")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    out = logs / LOSS_PLOT
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
 
 
 class _null:
