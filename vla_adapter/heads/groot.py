@@ -31,6 +31,7 @@ class GrootHeadConfig(FlowHeadConfig):
     num_time_buckets: int = 1000  # t is discretized to floor(t * buckets) before embedding, as in GR00T
     num_steps: int = 4  # default inference steps
     time_schedule: str = "groot_beta"  # GR00T's (s - Beta(1.5, 1)) / s with s = 0.999
+    state_in_adaln: bool = False  # also add the state's embedding to the adaLN conditioning (GR00T: token only)
 
     def __post_init__(self):
         super().__post_init__()
@@ -70,6 +71,7 @@ class GrootDiT(VelocityNet):
         self.action_w3 = nn.Linear(w, w)
         self.action_pos = nn.Parameter(torch.zeros(cfg.horizon, w))
         self.time_mlp = MLP(w, w, w)  # time embedding -> adaLN conditioning
+        self.state_cond = MLP(cfg.state_dim, w, w) if cfg.state_dim and cfg.state_in_adaln else None
         self.norm_out = AdaNorm(w, w)
         self.decoder = MLP(w, w, cfg.action_dim)
 
@@ -84,7 +86,8 @@ class GrootDiT(VelocityNet):
         prefix = [self.future_tokens.expand(b, -1, -1)]
         if self.state_in is not None:
             prefix.insert(0, self.state_in(state)[:, None])  # (B, 1, W)
-        return {"kv": kv, "mask": features.mask, "prefix": torch.cat(prefix, dim=1)}
+        cond = self.state_cond(state) if self.state_cond is not None else None  # (B, W)
+        return {"kv": kv, "mask": features.mask, "prefix": torch.cat(prefix, dim=1), "state_cond": cond}
 
     def forward(self, x_t, t, ctx):
         cfg = self.cfg
@@ -96,6 +99,8 @@ class GrootDiT(VelocityNet):
         a = self.action_w3(nn.functional.silu(a)) + self.action_pos  # (B, H, W)
         tokens = torch.cat([ctx["prefix"], a], dim=1)  # (B, n_prefix + H, W)
         cond = self.time_mlp(temb)  # (B, W)
+        if ctx["state_cond"] is not None:
+            cond = cond + ctx["state_cond"]
         for i, block in enumerate(self.blocks):
             if i in ctx["kv"]:
                 tokens = block(tokens, cond=cond, ctx_kv=ctx["kv"][i], ctx_mask=ctx["mask"])
