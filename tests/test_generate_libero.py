@@ -79,3 +79,21 @@ def test_libero_env_reused_across_episodes_matches_a_fresh_one():
         env.close()
     # the sim itself repeats to ~1e-13 (also with LIBERO's hard resets); no leak from the previous episode
     np.testing.assert_allclose(again, first, atol=1e-8)
+
+
+@pytest.mark.slow
+def test_only_the_cameras_asked_for_are_rendered_and_stored(tmp_path):
+    from vla_adapter.envs.libero import LiberoEnv
+
+    with pytest.raises(ValueError, match="LIBERO cameras must be"):
+        LiberoEnv("libero_object", 0, 32, cameras=["observation.images.top"])
+    out = tmp_path / "one_cam"
+    gen = generate("libero_object", 1, out, tasks=[6], resolution=32, fast_render=True, progress=False,
+                   cameras=["observation.images.image"])  # fmt: skip
+    assert gen["args"]["cameras"] == ["observation.images.image"] and gen["tasks"]["6"]["successes"] == 1
+    ds = LeRobotDataset(out)
+    frame = ds[0]
+    assert frame["observation.images.image"].shape == (32, 32, 3)
+    assert "observation.images.wrist_image" not in frame and "observation.images.wrist_image" not in ds.info["features"]
+    with pytest.raises(ValueError, match="was generated with"):  # another camera set is another dataset
+        generate("libero_object", 1, out, tasks=[6], resolution=32, fast_render=True, progress=False)

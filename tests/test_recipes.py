@@ -26,9 +26,9 @@ def test_presets_and_overrides():
     assert cfg.train.grad_accum == 2
     assert cfg.train.max_steps == 7 and cfg.train.batch_size == 3 and cfg.policy.head == "pi"
     assert cfg.policy.head_options == {"width": 64} and cfg.train.seed == 5 and cfg.policy.seed == 5
-    assert cfg.data.append_object_state  # on for the embedded default ...
+    assert cfg.data.append_object_state is None  # the embedded default: where the data have it ...
     real = preset("qwen3vl-4b", "flow_inn")
-    assert not real.data.append_object_state  # ... off for the real preset
+    assert real.data.append_object_state is False  # ... off for the real preset
     assert real.policy.backbone == "Qwen/Qwen3-VL-4B-Instruct" and real.policy.horizon == 8
     assert (real.policy.head_lr, real.policy.backbone_lr, real.train.max_steps) == (1e-4, 1e-5, 30_000)
     with pytest.raises(ValueError, match=r"unknown preset 'qwen3-vl-4b' \(did you mean 'qwen3vl-4b'\?\)"):
@@ -113,6 +113,15 @@ def test_bad_input_fails_in_one_line_before_training(datasets, tmp_path):
     assert run_script([str(RECIPES / "metaworld_flow_inn.py"), *common]).returncode == 0
     again = run_script([str(RECIPES / "metaworld_flow_inn.py"), *common])
     assert again.returncode == 2 and "holds another run's checkpoints" in again.stderr
+    # a dataset without the privileged object state: the embedded default's setting trains without it, saying so;
+    # asking for it explicitly is a one-line error before anything is written
+    no_state = [str(RECIPES / "libero_pi.py"), "--preset", "debug", "--dataset", str(datasets / "mw"),
+                "--max-steps", "1", "train.batch_size=2", "policy.image_size=32"]  # fmt: skip
+    plain = run_script([*no_state, "--output-dir", str(tmp_path / "plain")])
+    assert plain.returncode == 0 and "training without the privileged object state" in plain.stdout, plain.stderr
+    asked = run_script([*no_state, "--output-dir", str(tmp_path / "asked"), "data.append_object_state=true"])
+    assert asked.returncode == 2 and "has no 'observation.environment_state'" in asked.stderr
+    assert len(asked.stderr.strip().splitlines()) == 1 and not (tmp_path / "asked" / "checkpoints").exists()
     mixed = run_script(
         [
             str(RECIPES / "libero_flow_inn.py"),

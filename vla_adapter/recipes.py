@@ -38,7 +38,9 @@ class DataConfig:
     fast_render: bool = True  # embedded default: render without MSAA/shadows/reflections (~2x faster, pixels differ
     # slightly; the evaluator must render the same way)
     cache_dir: str = ".cache/datasets"  # embedded default: where generated data live (relative = the project's)
-    append_object_state: bool = False  # append the privileged object state to observation.state (see README)
+    # append the privileged object state to observation.state (see README): True, False, or None = where the
+    # data have it (the embedded default's generated data do; a published dataset does not: trained without)
+    append_object_state: bool | None = False
 
     def __post_init__(self):
         if self.episodes_per_task < 1 or self.resolution < 0:
@@ -69,13 +71,33 @@ class RecipeConfig:
     data: DataConfig = field(default_factory=DataConfig)
 
 
+# Head sizes of the embedded CPU default: ~1.2-1.4 M parameters each, ~20 steps/s at batch 32 on 2 cores. The
+# heads' own defaults (width 256, 6 blocks, GR00T's future tokens and context self-attention) are the GPU
+# setting and run ~20x slower here. Every head gets the same width and depth.
+CPU_HEAD_OPTIONS = {
+    "flow_inn": {
+        "velocity": {"width": 128, "num_blocks": 4, "num_future_tokens": 0, "num_context_layers": 0},
+        "inn_hidden": 128,
+    },
+    "groot": {"width": 128, "num_blocks": 4, "num_future_tokens": 0, "num_context_layers": 0},
+    "pi": {"width": 128, "num_layers": 4},
+}
+
+
 def _preset_default(head: str) -> RecipeConfig:
-    """The embedded CPU default: tiny offline Qwen3-VL, scripted libero_object demos, privileged state on."""
+    """The embedded CPU default: tiny offline Qwen3-VL, frozen (its features computed once and cached), the
+    agent-view camera, scripted libero_object demos (10 per task), privileged state on, a small head."""
     return RecipeConfig(
-        policy=PolicyConfig(head=head, horizon=8, n_action_steps=8, image_size=64, head_lr=3e-4, backbone_lr=3e-5),
-        train=TrainConfig(output_dir=f"outputs/libero_{head}", max_steps=300, batch_size=8, save_every=100),
-        data=DataConfig(append_object_state=True),
-    )
+        policy=PolicyConfig(
+            head=head, head_options=dict(CPU_HEAD_OPTIONS.get(head, {})), horizon=8, n_action_steps=8,
+            image_keys=["observation.images.image"], image_size=64, finetune="frozen", head_lr=1e-3,
+        ),
+        train=TrainConfig(
+            output_dir=f"outputs/libero_{head}", max_steps=3000, batch_size=32, save_every=500, keep_last=6,
+            warmup_steps=100,
+        ),
+        data=DataConfig(episodes_per_task=10, append_object_state=None),
+    )  # fmt: skip
 
 
 def _preset_debug(head: str) -> RecipeConfig:
@@ -83,7 +105,7 @@ def _preset_debug(head: str) -> RecipeConfig:
     cfg = _preset_default(head)
     cfg.policy.image_size = 32
     cfg.train = TrainConfig(output_dir=f"outputs/debug_{head}", max_steps=4, batch_size=2, save_every=2, warmup_steps=1)
-    cfg.data = DataConfig(tasks=[0], episodes_per_task=1, resolution=32, append_object_state=True)
+    cfg.data = DataConfig(tasks=[0], episodes_per_task=1, resolution=32, append_object_state=None)
     return cfg
 
 
@@ -232,6 +254,17 @@ def load_data(cfg: RecipeConfig):
                      seed=pol.seed, fast_render=data.fast_render, progress=PartialState().is_main_process,
                      cameras=cameras)  # fmt: skip
     ds = LeRobotDataset(root)
+    has_object_state = OBJECT_STATE in ds.features
+    if data.append_object_state and not has_object_state:
+        raise ValueError(
+            f"data.append_object_state=true, but {root} has no {OBJECT_STATE!r} (only the project's generated data "
+            "record it); leave it unset or set it to false"
+        )
+    if data.append_object_state is None:  # where the data have it
+        if not has_object_state and PartialState().is_main_process:
+            print(f"note: {root} has no {OBJECT_STATE!r}; training without the privileged object state")
+        data = dataclasses.replace(data, append_object_state=has_object_state)
+        cfg.data = data
     state_keys = [STATE] + ([OBJECT_STATE] if data.append_object_state else [])
     stats, binary = compute_stats(ds, keys=[ACTION, *state_keys])
     if isinstance(root, Path) and PartialState().is_main_process:

@@ -3,15 +3,15 @@
     generate("libero_object", episodes_per_task=50, out="data/libero_object", resolution=128)
     generate("metaworld:pick-place-v3,push-v3", episodes_per_task=50, out="data/mw", noise=0.1)
 
-LIBERO (``libero_object``): the scripted expert of ``envs/libero_expert.py`` from the benchmark's init
-states, cycled (attempt k of a task uses init state (seed + k) mod 50), after the 10 no-op settling
-steps; frames of the cameras asked for (default both) at ``resolution`` rotated 180 degrees (see ``envs/libero.py``), the 8-d
-state, the 7-d action, the instruction, and the privileged ``observation.environment_state`` (target
-object pos + xyzw quat, basket pos + quat: 14-d). Meta-World: attempt k of a task uses the MT1
-benchmark's goal/object positions k mod 50 (drawn with ``seed``), the benchmark's expert with optional
-Gaussian action noise (std ``noise``, then clipped to [-1, 1]), the 39-d observation as state, the
-4-d action, the ``corner`` camera when ``resolution`` > 0; an episode ends at the first
-``info["success"]``. Only successful episodes are kept.
+LIBERO (``libero_object``): the scripted expert of ``envs/libero_expert.py`` from the benchmark's init states,
+cycled (attempt k of a task uses init state (seed + k) mod 50), after the 10 no-op settling steps; frames of
+the cameras asked for (default both) at ``resolution`` rotated 180 degrees (see ``envs/libero.py``), the 8-d
+state, the 7-d action, the instruction, and the privileged ``observation.environment_state`` (target object
+pos + xyzw quat, basket pos + quat: 14-d). Meta-World: attempt k of a task uses the MT1 benchmark's
+goal/object positions k mod 50 (drawn with ``seed``), the benchmark's expert with optional Gaussian action
+noise (std ``noise``, then clipped to [-1, 1]), the 39-d observation as state, the 4-d action, the ``corner``
+camera when ``resolution`` > 0; an episode ends at the first ``info["success"]``. Only successful episodes are
+kept.
 
 ``meta/normalization_stats.json`` gets the statistics of the whole dataset at the end of every run, and
 ``meta/generation.json`` holds per task: attempts, successes, the expert's success rate, kept episodes

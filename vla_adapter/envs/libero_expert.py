@@ -151,9 +151,7 @@ class LiberoObjectExpert:
         grasp = obj + self.grasp_rel  # the grasp point moves with the object
         held = GRIP_EMPTY < width < GRIP_OPEN and np.linalg.norm((eef - obj)[:2]) < 0.04 and eef[2] - obj[2] < 0.12
         rot_ok = (self._target_rot() * Rotation.from_quat(o["robot0_eef_quat"]).inv()).magnitude() < 0.05
-        at_grasp = (
-            np.linalg.norm((grasp - eef)[:2]) < 0.008 and abs(grasp[2] - eef[2]) < self.grasp_tol_z and rot_ok
-        )
+        at_grasp = np.linalg.norm((grasp - eef)[:2]) < 0.008 and abs(grasp[2] - eef[2]) < self.grasp_tol_z and rot_ok
         if env.env.env._check_success():  # inside the basket: open, then retreat upwards
             if held:
                 self.phase = "open"
