@@ -327,3 +327,39 @@ def test_each_head_learns_a_conditional_problem(name):
     )
     assert after < before / 10, f"{name}: loss {before:.3f} -> {after:.4f}"
     assert err < 0.1 * var
+
+
+@pytest.mark.slow
+def test_state_in_adaln_learns_a_function_of_the_state_fast():
+    """Actions a smooth function of a 22-d state (as the privileged-state LIBERO data are): with the state in adaLN,
+    the GR00T-style DiT fits it in 1500 small steps; with the state as a token only it is measurably slower
+    (measured: sampled MSE / variance 0.25 against 0.43)."""
+    torch.set_num_threads(1)
+    s_dim, h, a = 22, 8, 7
+    w = torch.randn(s_dim, h * a, generator=torch.Generator().manual_seed(1)) / s_dim**0.5
+
+    def target(s):
+        return torch.tanh(2 * s @ w).view(-1, h, a)  # (B, H, A)
+
+    def feats(b):
+        return BackboneFeatures(torch.randn(b, 3, 6, 32), torch.ones(b, 6, dtype=torch.bool))
+
+    base = {"width": 64, "num_blocks": 2, "num_future_tokens": 0, "num_context_layers": 0}
+    ratios = {}
+    for adaln in (True, False):
+        torch.manual_seed(0)
+        net = make_head("groot", action_dim=a, horizon=h, feature_dim=32, state_dim=s_dim, **base, state_in_adaln=adaln)
+        opt = torch.optim.AdamW(net.parameters(), 1e-3)
+        for _ in range(1500):
+            s = torch.randn(32, s_dim)
+            loss = net.compute_loss(feats(32), target(s), state=s)["loss"]
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        net.eval()
+        s = torch.randn(256, s_dim)
+        with torch.no_grad():
+            pred = net.sample_actions(feats(256), state=s)
+        ratios[adaln] = ((pred - target(s)) ** 2).mean().item() / target(s).var().item()
+    print(f"sampled MSE / variance: state in adaLN {ratios[True]:.3f}, state token only {ratios[False]:.3f}")
+    assert ratios[True] < 0.4 and ratios[True] < 0.75 * ratios[False]

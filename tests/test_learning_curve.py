@@ -22,8 +22,8 @@ def test_curve_tables_and_plot(tmp_path):
     rows = []
     for train_step, k in ((500, 1), (1000, 4), (1500, 9)):
         lo, hi = wilson_interval(k, 10)
-        rows.append({"suite": "libero_object", "head": "flow_inn", "num_steps": 1, "train_step": train_step,
-                     "episodes": 10, "successes": k, "success_rate": k / 10, "ci95_low": lo, "ci95_high": hi})  # fmt: skip
+        row = {"suite": "libero_object", "head": "flow_inn", "num_steps": 1, "train_step": train_step}
+        rows.append({**row, "episodes": 10, "successes": k, "success_rate": k / 10, "ci95_low": lo, "ci95_high": hi})
     md, csv_path, png = write_curve(rows[::-1], tmp_path)  # any order in, training-step order out
     text = md.read_text()
     assert "| libero_object | flow_inn | 1 | 500 | 10% (1/10) |" in text
