@@ -153,3 +153,22 @@ def test_bad_input_fails_in_one_line_before_training(datasets, tmp_path):
     )
     assert launch.returncode != 0 and f"asks for {too_many} processes" in launch.stderr
     assert not (tmp_path / "many").exists()
+
+
+def test_overrides_are_type_checked_before_anything_is_stored():
+    cfg = parse_args(["train.overwrite=false", "train.betas=[0.8, 0.9]", "data.tasks=null"], "pi")
+    assert cfg.train.overwrite is False and cfg.train.betas == (0.8, 0.9) and cfg.data.tasks is None
+    assert parse_args(["train.resume=True"], "pi").train.resume is True  # JSON-invalid 'True' read as a bool
+    assert parse_args(["train.grad_clip=2"], "pi").train.grad_clip == 2.0
+    for pair, says in [
+        ("train.overwrite=maybe", "train.overwrite must be true or false"),  # a string 'maybe' was truthy
+        ("batch_size=abc", "train.batch_size must be an integer"),
+        ("batch_size=1.5", "train.batch_size must be an integer"),
+        ("policy.horizon=eight", "policy.horizon must be an integer"),
+        ("train.betas=[0.9]", "train.betas must be a JSON list of 2 floats"),
+        ("train.grad_clip=true", "train.grad_clip must be a number"),
+        ('data.tasks=[0,"a"]', r"data.tasks\[1\] must be an integer"),
+        ("policy.head_options=[1]", "policy.head_options must be a JSON object"),
+    ]:
+        with pytest.raises(ValueError, match=says):
+            parse_args([pair], "pi")

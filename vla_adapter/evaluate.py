@@ -114,7 +114,9 @@ def read_episodes(out_dir: str | Path) -> list[dict]:
     text = path.read_text()
     if text and not text.endswith("\n"):  # interrupted mid-line: cut the torn tail so appends stay valid
         text = text[: text.rfind("\n") + 1]
-        path.write_text(text)
+        # IMPORTANT: truncate in place, never rewrite: a kill during a rewrite would leave an empty file
+        with path.open("r+b") as f:
+            f.truncate(len(text.encode()))
     return [json.loads(line) for line in text.splitlines() if line.strip()]
 
 
