@@ -149,3 +149,35 @@ def test_a_bad_loss_on_one_process_stops_every_process(tmp_path):
     assert out.returncode != 0 and "non-finite loss" in out.stderr
     for step_dir in (tmp_path / "checkpoints").glob("step-*"):  # whatever was saved before is intact
         assert all(torch.isfinite(v).all() for v in weights(step_dir).values())
+
+
+def test_a_failed_overwrite_loses_nothing_and_a_finished_one_drops_the_old_run(tmp_path):
+    from vla_adapter.train import REPLACED
+
+    first = train_tiny.run(str(tmp_path), {"max_steps": 2, "save_every": 2}, finetune="frozen")
+    before = weights(first)
+    with pytest.raises(TrainingError, match="non-finite"):  # the new run dies before its first checkpoint
+        train_tiny.run(str(tmp_path), {"max_steps": 8, "save_every": 100, "overwrite": True}, poison=5,
+                       finetune="frozen")  # fmt: skip
+    assert not (tmp_path / "checkpoints" / first.name).exists()  # moved aside, not deleted
+    assert (tmp_path / REPLACED / "checkpoints" / first.name / "policy").is_dir()
+    again = train_tiny.run(str(tmp_path), {"max_steps": 2, "resume": True}, finetune="frozen")  # given back
+    assert again == first and not (tmp_path / REPLACED).exists()
+    assert all(torch.equal(before[k], v) for k, v in weights(again).items())
+    new = train_tiny.run(str(tmp_path), {"max_steps": 1, "save_every": 1, "overwrite": True}, finetune="frozen")
+    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == [new.name] == ["step-000001"]
+    assert not (tmp_path / REPLACED).exists()  # the new run's first checkpoint dropped the old run
+
+
+def test_one_training_per_output_folder(tmp_path):
+    from vla_adapter.train import OutputLock
+
+    with OutputLock(tmp_path):
+        with pytest.raises(TrainingError, match=rf"is in use by another training \(pid {os.getpid()}\)"):
+            OutputLock(tmp_path).__enter__()
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    (tmp_path / ".lock").write_text(str(dead.pid))  # left by a process that is gone: taken over
+    with OutputLock(tmp_path):
+        assert (tmp_path / ".lock").read_text() == str(os.getpid())
+    assert not (tmp_path / ".lock").exists()

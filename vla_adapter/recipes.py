@@ -13,6 +13,7 @@ Overrides are ``key=value`` pairs: a dotted path into the config (``train.batch_
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import dataclasses
 import difflib
@@ -333,7 +334,7 @@ def run(cfg: RecipeConfig) -> Path:
     from vla_adapter.data.chunking import collate
     from vla_adapter.heads import head_config
     from vla_adapter.policy import VLAPolicy
-    from vla_adapter.train import check_processes, prepare_output_dir, train
+    from vla_adapter.train import OutputLock, check_processes, prepare_output_dir, train
 
     # cpu=True where there is no GPU: otherwise a CPU launch of several processes initializes as one.
     state = PartialState(cpu=not torch.cuda.is_available())
@@ -342,13 +343,15 @@ def run(cfg: RecipeConfig) -> Path:
     head_config(pol.head, action_dim=pol.action_dim, horizon=pol.horizon, feature_dim=64, state_dim=pol.state_dim,
                 num_taps=len(pol.layers), **pol.head_options)  # fmt: skip
     prepare_output_dir(cfg.train, is_main=False)  # all before generating or loading anything
-    start = time.perf_counter()
-    dataset, stats, policy_cfg = load_data(cfg)
-    policy = VLAPolicy(policy_cfg, stats=stats)
-    note = " (privileged object state appended to observation.state)" if cfg.data.append_object_state else ""
-    print(f"data: {len(dataset)} frames, action {policy_cfg.action_dim}-d, state {policy_cfg.state_dim}-d{note}")
-    last = train(policy, dataset, cfg.train, collate)
-    print(f"recipe finished in {time.perf_counter() - start:.0f} s")
+    # one training per output folder: a second one is refused here, before any work (the lock is the main process's)
+    with OutputLock(cfg.train.output_dir) if state.is_main_process else contextlib.nullcontext():
+        start = time.perf_counter()
+        dataset, stats, policy_cfg = load_data(cfg)
+        policy = VLAPolicy(policy_cfg, stats=stats)
+        note = " (privileged object state appended to observation.state)" if cfg.data.append_object_state else ""
+        print(f"data: {len(dataset)} frames, action {policy_cfg.action_dim}-d, state {policy_cfg.state_dim}-d{note}")
+        last = train(policy, dataset, cfg.train, collate)
+        print(f"recipe finished in {time.perf_counter() - start:.0f} s")
     return last
 
 

@@ -145,23 +145,89 @@ def check_processes(world: int) -> None:
         raise TrainingError(f"accelerate asks for {world} processes but this machine has {available} {what}")
 
 
+REPLACED = ".replaced"  # in output_dir: the run an --overwrite replaces, kept until the new run's first checkpoint
+
+
 def prepare_output_dir(cfg: TrainConfig, is_main: bool) -> Path | None:
-    """Refuses to mix runs; returns the checkpoint to resume from (or None). Runs before any training."""
-    root = Path(cfg.output_dir) / "checkpoints"
-    existing = ckpt.checkpoint_dirs(root)
+    """Refuses to mix runs; returns the checkpoint to resume from (or None). Runs before any training.
+
+    ``--overwrite`` moves the old run's checkpoints and logs aside (``<output_dir>/.replaced/``) and the first
+    checkpoint of the new run deletes them; a new run that fails or is killed before that gives them back at the
+    next start, so a failed overwrite loses nothing."""
+    out = Path(cfg.output_dir)
+    root, aside = out / "checkpoints", out / REPLACED
+    if is_main and not ckpt.checkpoint_dirs(root) and ckpt.checkpoint_dirs(aside / "checkpoints"):
+        for name in ("checkpoints", "logs"):
+            if (aside / name).exists():
+                shutil.rmtree(out / name, ignore_errors=True)
+                os.replace(aside / name, out / name)
+        shutil.rmtree(aside, ignore_errors=True)
+        print(f"{out}: restored the run that an unfinished --overwrite had moved aside")
+    existing = ckpt.checkpoint_dirs(root) or ckpt.checkpoint_dirs(aside / "checkpoints")
     if cfg.resume:
         if not existing:
             raise TrainingError(f"--resume: no checkpoint in {root}; run without --resume to start")
-        return existing[-1]
+        return root / existing[-1].name
     if existing and not cfg.overwrite:
         raise TrainingError(
             f"{cfg.output_dir} holds another run's checkpoints ({existing[-1].name}); pass --resume to continue it "
             "or --overwrite to start over"
         )
     if existing and is_main:
-        shutil.rmtree(root)
-        shutil.rmtree(Path(cfg.output_dir) / "logs", ignore_errors=True)
+        shutil.rmtree(aside, ignore_errors=True)
+        aside.mkdir(parents=True)
+        for name in ("checkpoints", "logs"):
+            if (out / name).exists():
+                os.replace(out / name, aside / name)
     return None
+
+
+def drop_replaced(cfg: TrainConfig) -> None:
+    """The new run has a checkpoint: the run an --overwrite moved aside goes."""
+    shutil.rmtree(Path(cfg.output_dir) / REPLACED, ignore_errors=True)
+
+
+class OutputLock:
+    """``<output_dir>/.lock`` (the owner's pid) for the main process: a second training on the same folder is
+    refused in one line; a lock left by a dead process is taken over."""
+
+    def __init__(self, output_dir: str | Path):
+        self.path = Path(output_dir) / ".lock"
+
+    def __enter__(self):
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        for _ in range(2):
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            except FileExistsError:
+                try:
+                    pid = int(self.path.read_text().strip() or 0)
+                except (OSError, ValueError):
+                    pid = 0
+                if pid and _alive(pid):
+                    raise TrainingError(
+                        f"{self.path.parent} is in use by another training (pid {pid}); wait for it or use another "
+                        "--output-dir"
+                    ) from None
+                self.path.unlink(missing_ok=True)  # stale: its process is gone
+                continue
+            with os.fdopen(fd, "w") as f:
+                f.write(str(os.getpid()))
+            return self
+        raise TrainingError(f"could not take {self.path}; remove it if no training uses {self.path.parent}")
+
+    def __exit__(self, *exc):
+        self.path.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def check_resume_compatible(resume_from: Path, policy: VLAPolicy, cfg: TrainConfig, world: int) -> dict:
@@ -292,6 +358,8 @@ def train(policy: VLAPolicy, dataset, cfg: TrainConfig, collate_fn, *, accelerat
             )
         accelerator.wait_for_everyone()
         final = ckpt.finalize(root, step, cfg.keep_last) if is_main else root / f"{ckpt.PREFIX}{step:06d}"
+        if is_main:
+            drop_replaced(cfg)
         accelerator.wait_for_everyone()
         return final
 
