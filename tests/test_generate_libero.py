@@ -97,3 +97,67 @@ def test_only_the_cameras_asked_for_are_rendered_and_stored(tmp_path):
     assert "observation.images.wrist_image" not in frame and "observation.images.wrist_image" not in ds.info["features"]
     with pytest.raises(ValueError, match="was generated with"):  # another camera set is another dataset
         generate("libero_object", 1, out, tasks=[6], resolution=32, fast_render=True, progress=False)
+
+
+@pytest.mark.slow
+def test_dart_noise_perturbs_the_executed_motion_and_records_the_experts_action():
+    from vla_adapter.data.generate import rollout_libero
+    from vla_adapter.envs.libero import LiberoEnv
+    from vla_adapter.envs.libero_expert import LiberoObjectExpert
+
+    env, expert = LiberoEnv("libero_object", 6, None), LiberoObjectExpert()
+    try:
+        clean, ok_clean, _ = rollout_libero(env, expert, 0)
+        executed, step = [], env.step
+        env.step = lambda a, render=True: executed.append(np.array(a)) or step(a, render)  # what the sim gets
+        noisy, ok_noisy, _ = rollout_libero(env, expert, 0, noise=0.2, noise_seed=3)
+        env.step = step
+        again, _, _ = rollout_libero(env, expert, 0, noise=0.2, noise_seed=3)
+    finally:
+        env.close()
+    assert ok_clean and ok_noisy  # the expert corrects the perturbations and still succeeds
+    np.testing.assert_array_equal(noisy["action"], again["action"])  # the noise is a function of its seed
+    n = min(len(clean["action"]), len(noisy["action"]))
+    assert not np.allclose(clean["observation.state"][:n], noisy["observation.state"][:n])  # another path ...
+    # ... the sim executed the recorded (expert's) action plus noise on the motion dims, the gripper untouched
+    executed = np.stack(executed)  # (T, 7)
+    diff = executed - noisy["action"]
+    assert 0.1 < diff[:, :6].std() < 0.25 and np.abs(diff[:, :6]).max() > 0.3
+    np.testing.assert_array_equal(diff[:, 6], 0.0)
+    assert np.abs(executed).max() <= 1.0
+
+
+@pytest.mark.slow
+def test_replaying_a_stored_demonstration_through_the_evaluator_succeeds(tmp_path):
+    """The evaluator's loop (init state, settling, action execution every step, the benchmark's success check)
+    is the data's: a 'policy' that replays a stored episode's actions from its init state succeeds."""
+    from types import SimpleNamespace
+
+    import torch
+
+    from vla_adapter.envs.libero import LiberoEnv
+    from vla_adapter.evaluate import run_episode
+
+    out = tmp_path / "replay"
+    generate("libero_object", 1, out, tasks=[2], resolution=32, fast_render=True, progress=False,
+             cameras=["observation.images.image"])  # fmt: skip
+    ds = LeRobotDataset(out)
+    actions, init = torch.from_numpy(np.asarray(ds.action)), ds.episodes[0]["init_state_index"]
+
+    class Replay:
+        config = SimpleNamespace(n_action_steps=8, image_keys=["observation.images.image"])
+        last_timing: dict = {}
+
+        def reset(self):
+            self.t = 0
+
+        def select_action(self, batch, num_steps=None):
+            self.t += 1
+            return actions[min(self.t - 1, len(actions) - 1)][None]  # (1, 7)
+
+    env = LiberoEnv("libero_object", 2, 32, fast_render=True, cameras=["observation.images.image"])
+    try:
+        rec = run_episode(Replay(), env, init, 1, env.max_steps, append_object_state=False)
+    finally:
+        env.close()
+    assert rec["success"] and rec["env_steps"] <= len(actions)

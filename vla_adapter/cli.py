@@ -159,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tasks", default=None, help="comma-separated task ids (default: all tasks of the suite)")
     p.add_argument("--resolution", type=int, default=128, help="camera images are RxR (Meta-World: 0 = no camera)")
     p.add_argument("--seed", type=int, default=0, help="LIBERO: first init state; Meta-World: episode seeds")
-    p.add_argument("--noise", type=float, default=0.0, help="Meta-World: std of Gaussian noise on expert actions")
+    p.add_argument("--noise", type=float, default=0.0, help="std of expert action noise (LIBERO: executed only)")
     p.add_argument("--max-attempts", type=int, default=None, help="attempts per task (default 3 * episodes + 5)")
     p.add_argument("--fast-render", action="store_true", help="no MSAA/shadows/reflections: faster, pixels differ")
     p.add_argument("--cameras", default=None, help="LIBERO: cameras to store, e.g. image (default: image,wrist_image)")

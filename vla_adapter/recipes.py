@@ -39,12 +39,16 @@ class DataConfig:
     resolution: int = 64  # embedded default: camera images are resolution² (Meta-World: 0 = no camera)
     fast_render: bool = True  # embedded default: render without MSAA/shadows/reflections (~2x faster, pixels differ
     # slightly; the evaluator must render the same way)
+    noise: float = 0.0  # embedded default: std of noise on the expert's actions (LIBERO: on the executed motion only,
+    # the expert's own action is recorded, DART-style; Meta-World: recorded as executed)
     cache_dir: str = ".cache/datasets"  # embedded default: where generated data live (relative = the project's)
     # append the privileged object state to observation.state (see README): True, False, or None = where the
     # data have it (the embedded default's generated data do; a published dataset does not: trained without)
     append_object_state: bool | None = False
 
     def __post_init__(self):
+        if self.noise < 0:
+            raise ValueError(f"DataConfig.noise must be >= 0, got {self.noise}")
         if self.episodes_per_task < 1 or self.resolution < 0:
             raise ValueError(
                 f"DataConfig: episodes_per_task must be >= 1 and resolution >= 0, got "
@@ -58,6 +62,8 @@ class DataConfig:
         render = "_fast" if self.fast_render else ""
         name = f"{self.suite.replace(':', '_').replace(',', '+')}_t{tasks}_e{self.episodes_per_task}_r{self.resolution}"
         name += render
+        if self.noise:
+            name += f"_n{self.noise:g}"
         if cameras is not None and self.suite.startswith("libero"):
             from vla_adapter.envs.libero import CAMERAS
 
@@ -298,7 +304,7 @@ def load_data(cfg: RecipeConfig):
         with PartialState().main_process_first():
             generate(data.suite, data.episodes_per_task, root, tasks=data.tasks, resolution=data.resolution,
                      seed=pol.seed, fast_render=data.fast_render, progress=PartialState().is_main_process,
-                     cameras=cameras)  # fmt: skip
+                     cameras=cameras, noise=data.noise)  # fmt: skip
     ds = LeRobotDataset(root)
     has_object_state = OBJECT_STATE in ds.features
     if data.append_object_state and not has_object_state:

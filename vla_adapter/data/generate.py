@@ -4,14 +4,14 @@
     generate("metaworld:pick-place-v3,push-v3", episodes_per_task=50, out="data/mw", noise=0.1)
 
 LIBERO (``libero_object``): the scripted expert of ``envs/libero_expert.py`` from the benchmark's init states,
-cycled (attempt k of a task uses init state (seed + k) mod 50), after the 10 no-op settling steps; frames of
-the cameras asked for (default both) at ``resolution`` rotated 180 degrees (see ``envs/libero.py``), the 8-d
-state, the 7-d action, the instruction, and the privileged ``observation.environment_state`` (target object
-pos + xyzw quat, basket pos + quat: 14-d). Meta-World: attempt k of a task uses the MT1 benchmark's
-goal/object positions k mod 50 (drawn with ``seed``), the benchmark's expert with optional Gaussian action
-noise (std ``noise``, then clipped to [-1, 1]), the 39-d observation as state, the 4-d action, the ``corner``
-camera when ``resolution`` > 0; an episode ends at the first ``info["success"]``. Only successful episodes are
-kept.
+cycled (attempt k of a task uses init state (seed + k) mod 50), after the 10 no-op settling steps; frames of the
+cameras asked for (default both) at ``resolution`` rotated 180 degrees (see ``envs/libero.py``), the 8-d state,
+the 7-d action, the instruction, and the privileged ``observation.environment_state`` (target object pos + xyzw
+quat, basket pos + quat: 14-d); with ``noise`` > 0 the executed motion is perturbed and the expert's own action
+recorded (DART-style, see ``rollout_libero``). Meta-World: attempt k of a task uses the MT1 benchmark's
+goal/object positions k mod 50 (drawn with ``seed``), the benchmark's expert with optional Gaussian action noise
+(std ``noise``, then clipped to [-1, 1]), the 39-d observation as state, the 4-d action, the ``corner`` camera
+when ``resolution`` > 0; an episode ends at the first ``info["success"]``. Only successful episodes are kept.
 
 ``meta/normalization_stats.json`` gets the statistics of the whole dataset at the end of every run, and
 ``meta/generation.json`` holds per task: attempts, successes, the expert's success rate, kept episodes
@@ -85,8 +85,15 @@ def _stack(frames: list[dict]) -> dict[str, np.ndarray]:
     return {k: np.stack([f[k] for f in frames]) for k in frames[0] if k != "task"}
 
 
-def rollout_libero(env, expert, init_index: int, record: bool = True) -> tuple[dict | None, bool, int]:
-    """One expert episode: (frames or None, success, steps)."""
+def rollout_libero(
+    env, expert, init_index: int, record: bool = True, noise: float = 0.0, noise_seed: int = 0
+) -> tuple[dict | None, bool, int]:
+    """One expert episode: (frames or None, success, steps).
+
+    ``noise`` > 0 (DART-style): the executed motion (the 6 end-effector deltas) gets Gaussian noise of that std,
+    the recorded action is the expert's own; the expert reads the perturbed state at the next step, so the data
+    show corrections back to the task from states a slightly imprecise policy reaches."""
+    rng = np.random.default_rng(noise_seed)
     obs = env.reset(init_index)
     expert.reset(env)
     target, basket = expert.target, expert.basket
@@ -99,7 +106,10 @@ def rollout_libero(env, expert, init_index: int, record: bool = True) -> tuple[d
                 [o[f"{target}_pos"], o[f"{target}_quat"], o[f"{basket}_pos"], o[f"{basket}_quat"]]
             )
             frames.append({**obs, "action": action, "observation.environment_state": env_state.astype(np.float32)})
-        obs, _, _, _ = env.step(action)
+        executed = action.copy()
+        if noise:
+            executed[:6] = np.clip(executed[:6] + rng.normal(0.0, noise, 6), -1.0, 1.0)
+        obs, _, _, _ = env.step(executed)
         steps += 1
     success = bool(env.env.env._check_success())  # the benchmark's check, in the final state (after release)
     return (_stack(frames) if record and frames else None), success, steps
@@ -131,6 +141,7 @@ def _libero_attempts(
     need: int,
     max_attempts: int,
     cameras: list[str] | None = None,
+    noise: float = 0.0,
 ):
     """Expert attempts on one LIBERO task, one env for all of them: yields (meta, frames or None, success, s)."""
     from vla_adapter.envs.libero import LiberoEnv
@@ -143,8 +154,11 @@ def _libero_attempts(
         attempt, kept = first_attempt, 0
         while kept < need and attempt < max_attempts:
             init_index = (seed + attempt) % len(env.task.init_states)
-            frames, success, _ = rollout_libero(env, expert, init_index)
+            noise_seed = seed * 100_003 + task * 1_009 + attempt  # per attempt: a resumed run draws the same
+            frames, success, _ = rollout_libero(env, expert, init_index, noise=noise, noise_seed=noise_seed)
             meta = {"task_id": task, "attempt": attempt, "init_state_index": init_index}
+            if noise:
+                meta["noise_seed"] = noise_seed
             yield meta, (frames if success else None), success, time.perf_counter() - t0
             t0 = time.perf_counter()
             attempt, kept = attempt + 1, kept + int(success)
@@ -255,7 +269,7 @@ def generate(
             rec = per_task[str(task)]
             rec["instruction"] = get_task(suite, task).instruction
             need = episodes_per_task - len(kept[str(task)])
-            return suite, task, resolution, fast_render, seed, rec["attempts"], need, max_attempts, cameras
+            return suite, task, resolution, fast_render, seed, rec["attempts"], need, max_attempts, cameras, noise
 
         workers = _libero_workers(len(pending), episodes_per_task, resolution)
         if workers == 1:
