@@ -94,7 +94,7 @@ CPU_HEAD_OPTIONS = {
 
 def _preset_default(head: str) -> RecipeConfig:
     """The embedded CPU default: tiny offline Qwen3-VL, frozen (its features computed once and cached), the
-    agent-view camera, scripted libero_object demos (10 per task), privileged state on, a small head."""
+    agent-view camera, scripted libero_object demos (10 per task), privileged state on, a small head, EMA weights."""
     return RecipeConfig(
         policy=PolicyConfig(
             head=head, head_options=copy.deepcopy(CPU_HEAD_OPTIONS.get(head, {})), horizon=8, n_action_steps=8,
@@ -102,7 +102,7 @@ def _preset_default(head: str) -> RecipeConfig:
         ),
         train=TrainConfig(
             output_dir=f"outputs/libero_{head}", max_steps=3000, batch_size=32, save_every=500, keep_last=6,
-            warmup_steps=100,
+            warmup_steps=100, ema_decay=0.999,  # EMA: held-out flow_inn@1 41/50 with it, 35/50 without (same data)
         ),
         data=DataConfig(episodes_per_task=10, append_object_state=None),
     )  # fmt: skip
