@@ -79,7 +79,7 @@ class RecipeConfig:
     data: DataConfig = field(default_factory=DataConfig)
 
 
-# Head sizes of the embedded CPU default: ~1.2-1.4 M parameters each, ~20 steps/s at batch 32 on 2 cores. The
+# Head sizes of the embedded CPU default: ~1.2-1.4 M parameters each, 15-18 training steps/s at batch 32 here. The
 # heads' own defaults (width 256, 6 blocks, GR00T's future tokens and context self-attention) are the GPU
 # setting and run ~20x slower here. Every head gets the same width and depth. The DiT heads also feed the state
 # into adaLN (state_in_adaln): measured on held-out libero_object starts, flow_inn@1 succeeded 38/50 with it
@@ -197,9 +197,6 @@ def apply_override(cfg: RecipeConfig, key: str, value) -> None:
     field_type = next(f.type for f in dataclasses.fields(obj) if f.name == name)
     values[name] = coerce(value, field_type, f"{part_name}.{name}")
     setattr(cfg, part_name, type(obj)(**values))  # validated by the part's __post_init__
-
-
-_SCALARS = {"bool": bool, "int": int, "float": float, "str": str}
 
 
 def coerce(value, field_type: str, where: str):
