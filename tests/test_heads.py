@@ -1,5 +1,7 @@
 """Every head through the public interface: shapes, masks, determinism, step counts, learning, bad input."""
 
+import json
+
 import pytest
 import torch
 
@@ -329,11 +331,9 @@ def test_each_head_learns_a_conditional_problem(name):
     assert err < 0.1 * var
 
 
-@pytest.mark.slow
-def test_state_in_adaln_learns_a_function_of_the_state_fast():
-    """Actions a smooth function of a 22-d state (as the privileged-state LIBERO data are): with the state in adaLN,
-    the GR00T-style DiT fits it in 1500 small steps; with the state as a token only it is measurably slower
-    (measured: sampled MSE / variance 0.25 against 0.43)."""
+def _state_problem_ratio(name: str, options: dict, steps: int = 1500) -> float:
+    """Trains a head on actions that are a smooth function of a 22-d state (as the privileged-state LIBERO data
+    are; the backbone features are noise) and returns its sampled MSE / target variance on new states."""
     torch.set_num_threads(1)
     s_dim, h, a = 22, 8, 7
     w = torch.randn(s_dim, h * a, generator=torch.Generator().manual_seed(1)) / s_dim**0.5
@@ -344,22 +344,41 @@ def test_state_in_adaln_learns_a_function_of_the_state_fast():
     def feats(b):
         return BackboneFeatures(torch.randn(b, 3, 6, 32), torch.ones(b, 6, dtype=torch.bool))
 
-    base = {"width": 64, "num_blocks": 2, "num_future_tokens": 0, "num_context_layers": 0}
-    ratios = {}
-    for adaln in (True, False):
-        torch.manual_seed(0)
-        net = make_head("groot", action_dim=a, horizon=h, feature_dim=32, state_dim=s_dim, **base, state_in_adaln=adaln)
-        opt = torch.optim.AdamW(net.parameters(), 1e-3)
-        for _ in range(1500):
-            s = torch.randn(32, s_dim)
-            loss = net.compute_loss(feats(32), target(s), state=s)["loss"]
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-        net.eval()
-        s = torch.randn(256, s_dim)
-        with torch.no_grad():
-            pred = net.sample_actions(feats(256), state=s)
-        ratios[adaln] = ((pred - target(s)) ** 2).mean().item() / target(s).var().item()
-    print(f"sampled MSE / variance: state in adaLN {ratios[True]:.3f}, state token only {ratios[False]:.3f}")
-    assert ratios[True] < 0.4 and ratios[True] < 0.75 * ratios[False]
+    torch.manual_seed(0)
+    net = make_head(name, action_dim=a, horizon=h, feature_dim=32, state_dim=s_dim, **options)
+    opt = torch.optim.AdamW(net.parameters(), 1e-3)
+    for _ in range(steps):
+        s = torch.randn(32, s_dim)
+        loss = net.compute_loss(feats(32), target(s), state=s)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    net.eval()
+    s = torch.randn(256, s_dim)
+    with torch.no_grad():
+        pred = net.sample_actions(feats(256), state=s)
+    return ((pred - target(s)) ** 2).mean().item() / target(s).var().item()
+
+
+def _small_cpu_options(name: str) -> dict:
+    """The embedded CPU default's head options (recipes.CPU_HEAD_OPTIONS), at half width and depth."""
+    from vla_adapter.recipes import CPU_HEAD_OPTIONS
+
+    opts = json.loads(json.dumps(CPU_HEAD_OPTIONS[name]))
+    net = opts["velocity"] if name == "flow_inn" else opts
+    net.update(width=64, **({"num_layers": 2} if name == "pi" else {"num_blocks": 2}))
+    if name == "flow_inn":
+        opts["inn_hidden"] = 64
+    return opts
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["pi", "groot", "flow_inn"])
+def test_the_cpu_default_heads_learn_a_function_of_the_state_fast(name):
+    """Every head as the embedded default configures it picks up its state conditioning in 1500 small steps.
+    Measured (sampled MSE / variance): pi 0.25, groot 0.25 (their default steps), flow_inn 0.37 (one step); the
+    settings the defaults replaced were far slower: pi with pi0's time-into-tokens MLP 1.26, groot with the state
+    as a token only 0.43."""
+    ratio = _state_problem_ratio(name, _small_cpu_options(name))
+    print(f"{name}: sampled MSE / variance {ratio:.3f}")
+    assert ratio < 0.4

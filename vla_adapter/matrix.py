@@ -33,6 +33,8 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from vla_adapter.recipes import METAWORLD_TASKS
+
 HEADS = ("pi", "groot", "flow_inn")
 # The step counts each head is usually run at (the paper's comparison): flow_inn at 1 against these.
 REFERENCE_STEPS = {"pi": 10, "groot": 4}
@@ -62,20 +64,13 @@ class MatrixConfig:
     seed: int = 0
 
 
-MW_TASKS = ["reach-v3", "push-v3", "button-press-topdown-v3", "drawer-close-v3"]  # hard to trivial (measured, pi)
-
-
 def preset(name: str) -> MatrixConfig:
-    if name == "full":
+    if name == "full":  # >= 50 held-out episodes in every cell: 13 of each Meta-World task, 5 of each LIBERO task
         return MatrixConfig(
             suites=[
-                SuiteSpec(
-                    "metaworld", "metaworld",
-                    {"data.suite": "metaworld:" + ",".join(MW_TASKS), "data.episodes_per_task": 15,
-                     "train.max_steps": 400},
-                    eval_suite="metaworld:" + ",".join(MW_TASKS), episodes_per_task=10,
-                ),
-                SuiteSpec("libero_object", "default", {}, eval_suite="libero_object", tasks=[0, 1, 2, 3, 4]),
+                SuiteSpec("metaworld", "metaworld", {}, eval_suite="metaworld:" + ",".join(METAWORLD_TASKS),
+                          episodes_per_task=13),
+                SuiteSpec("libero_object", "default", {}, eval_suite="libero_object", episodes_per_task=5),
             ]
         )  # fmt: skip
     if name == "quick":
@@ -85,7 +80,7 @@ def preset(name: str) -> MatrixConfig:
                 SuiteSpec(
                     "metaworld", "metaworld",
                     {"data.suite": "metaworld:" + ",".join(tasks), "data.episodes_per_task": 5,
-                     "train.max_steps": 150, "train.save_every": 50},
+                     "train.max_steps": 1000, "train.save_every": 500},
                     eval_suite="metaworld:" + ",".join(tasks), episodes_per_task=2,
                 )
             ]

@@ -27,7 +27,9 @@ from vla_adapter.config import PolicyConfig
 from vla_adapter.train import TrainConfig, TrainingError
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
-OBJECT_STATE = "observation.environment_state"  # the privileged object state the scripted generator records
+OBJECT_STATE = "observation.environment_state"
+# The metaworld preset's tasks, hard to trivial for a learned policy (measured with pi); make eval uses them too.
+METAWORLD_TASKS = ["reach-v3", "push-v3", "button-press-topdown-v3", "drawer-close-v3"]  # the privileged object state the scripted generator records
 
 
 @dataclass
@@ -88,7 +90,10 @@ _DIT = {"width": 128, "num_blocks": 4, "num_future_tokens": 0, "num_context_laye
 CPU_HEAD_OPTIONS = {
     "flow_inn": {"velocity": _DIT, "inn_hidden": 128},
     "groot": _DIT,
-    "pi": {"width": 128, "num_layers": 4},
+    # pi0.5's time conditioning (adaptive norms): on a state-only conditional problem pi0's time-into-the-action-
+    # tokens MLP left sampled MSE at 0.42 of the target variance after 1500 steps against 0.065 with adanorm
+    # (openpi's 4e-3 minimum sinusoid period feeds the tokens near-random features at this scale)
+    "pi": {"width": 128, "num_layers": 4, "time_conditioning": "adanorm"},
 }
 
 
@@ -118,15 +123,13 @@ def _preset_debug(head: str) -> RecipeConfig:
 
 
 def _preset_metaworld(head: str) -> RecipeConfig:
-    """Meta-World with the benchmark's experts: 39-d state, 4-d action, one camera."""
-    return RecipeConfig(
-        policy=PolicyConfig(
-            head=head, action_dim=4, state_dim=39, horizon=8, n_action_steps=8, image_size=64,
-            image_keys=["observation.images.image"], head_lr=3e-4, backbone_lr=3e-5,
-        ),
-        train=TrainConfig(output_dir=f"outputs/metaworld_{head}", max_steps=300, batch_size=8, save_every=100),
-        data=DataConfig(suite="metaworld:pick-place-v3,push-v3,door-open-v3", episodes_per_task=5, resolution=64),
-    )  # fmt: skip
+    """Meta-World with the benchmark's experts (39-d state with the goal, 4-d action, the corner camera), trained
+    as the embedded default is: frozen tiny backbone with cached features, the small CPU heads, EMA weights."""
+    cfg = _preset_default(head)
+    cfg.policy = dataclasses.replace(cfg.policy, action_dim=4, state_dim=39)
+    cfg.train = dataclasses.replace(cfg.train, output_dir=f"outputs/metaworld_{head}")
+    cfg.data = DataConfig(suite="metaworld:" + ",".join(METAWORLD_TASKS), episodes_per_task=15, resolution=64)
+    return cfg
 
 
 def _preset_qwen3vl_4b(head: str) -> RecipeConfig:
