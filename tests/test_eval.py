@@ -181,3 +181,71 @@ def test_libero_protocol_settling_max_steps_and_success(tmp_path):
     assert batch["observation.state"].shape == (1, 22) and batch["observation.images.image"].shape == (1, 32, 32, 3)
     expected = np.concatenate([obs["observation.state"], recorded])
     assert torch.equal(batch["observation.state"][0], torch.from_numpy(expected))
+
+
+def test_an_out_folder_holds_one_checkpoint_and_its_settings(tmp_path, monkeypatch):
+    """Issue 12 #5: a reused --out never mixes checkpoints or settings, never counts an episode twice (another
+    working folder, another path to the same checkpoint, repeated steps or tasks), retries errored episodes,
+    and is refused while another evaluation holds it."""
+    import shutil
+
+    from vla_adapter.evaluate import SETTINGS_FILE
+    from vla_adapter.train import OutputLock
+
+    mw = dict(action_dim=4, state_dim=39, image_keys=MW_IMAGE)
+    a = _save(tmp_path, "a", **mw)
+    out = tmp_path / "out"
+    kw = dict(out_dir=out, resolution=32, max_steps=4, progress=False)
+    evaluate(a, "metaworld:reach-v3", [0, 0], 1, steps=[1, 1], **kw)  # repeated task and step count: run once
+    assert len(read_episodes(out)) == 1 and json.loads((out / SETTINGS_FILE).read_text())["head"] == "pi"
+    copy = shutil.copytree(a, tmp_path / "elsewhere" / "renamed")  # the same checkpoint, another path and folder
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    evaluate(copy, "metaworld:reach-v3", None, 1, steps=[1], **kw)
+    assert len((out / EPISODES_FILE).read_text().splitlines()) == 1 and summarize(out)[0]["episodes"] == 1
+
+    b = _save(tmp_path, "b", seed=1, **mw)  # other weights
+    before = (out / EPISODES_FILE).read_bytes()
+    for ckpt, extra, what in [(b, {}, "checkpoint_sha256"), (a, {"max_steps": 5}, "max_steps 4 here, 5 now"),
+                              (a, {"resolution": 64}, "resolution 32 here, 64 now")]:  # fmt: skip
+        with pytest.raises(ValueError, match=f"holds episodes of other settings .*{what}"):
+            evaluate(ckpt, "metaworld:reach-v3", None, 1, steps=[1], **{**kw, **extra})
+    assert (out / EPISODES_FILE).read_bytes() == before  # nothing written by a refusal
+
+    with OutputLock(out, job="evaluation", option="--out"):  # a live process holds it (this one)
+        with pytest.raises(ValueError, match="in use by another evaluation .* use another --out"):
+            evaluate(a, "metaworld:reach-v3", None, 2, steps=[1], **kw)
+    assert (out / EPISODES_FILE).read_bytes() == before
+
+    old = tmp_path / "old"  # a folder an older version wrote: episodes, no settings
+    old.mkdir()
+    (old / EPISODES_FILE).write_bytes(before)
+    with pytest.raises(ValueError, match="without eval_settings.json"):
+        evaluate(a, "metaworld:reach-v3", None, 1, steps=[1], **{**kw, "out_dir": old})
+
+    nan = _save(tmp_path, "nan", nan=True, **mw)  # errors every episode: a rerun retries them, counted once
+    for _ in range(2):
+        evaluate(nan, "metaworld:reach-v3", None, 2, steps=[1], **{**kw, "out_dir": tmp_path / "err"})
+    assert len((tmp_path / "err" / EPISODES_FILE).read_text().splitlines()) == 4
+    assert [r["episodes"] for r in summarize(tmp_path / "err")] == [2]
+
+
+def test_eval_refuses_set_ups_it_cannot_run(tmp_path, capsys):
+    """Issue 12 #6: a negative resolution and a normalization.json of another action size are one-line errors
+    (exit 2) before any episode, not a table of failures with exit status 0."""
+    ckpt = _save(tmp_path, "mw", action_dim=4, state_dim=39, image_keys=MW_IMAGE)
+    argv = ["eval", "--checkpoint", str(ckpt), "--suite", "metaworld:reach-v3", "--episodes-per-task", "1",
+            "--max-steps", "2", "--out", str(tmp_path / "o")]  # fmt: skip
+    assert cli_main([*argv, "--resolution=-5"]) == 2
+    assert "resolution must be >= 0" in capsys.readouterr().err
+    stats = {"stats": {"action": {"mean": [0.0] * 5, "std": [1.0] * 5}}, "modes": {"action": "mean_std"}}
+    (ckpt / "normalization.json").write_text(json.dumps(stats))  # another data set's: 5 action dims, policy 4
+    assert cli_main(argv) == 2
+    err = capsys.readouterr().err
+    assert "normalization.json: statistics action." in err and "have 5 dims, the policy's action has 4" in err
+    assert not (tmp_path / "o" / EPISODES_FILE).exists()
+
+    meta = json.loads((ckpt / "config.json").read_text())
+    meta["policy"]["horizon"] = "8"  # a string where an integer belongs
+    (ckpt / "config.json").write_text(json.dumps(meta))
+    assert cli_main(argv) == 2
+    assert "config.json: policy field 'horizon' must be an integer, got '8'" in capsys.readouterr().err

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import dataclass, field
 
 from vla_adapter.data.normalize import NORM_MODES
@@ -95,9 +96,53 @@ class PolicyConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> PolicyConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
+    def from_dict(cls, d: dict, where: str = "PolicyConfig") -> PolicyConfig:
+        """From ``to_dict``'s JSON; every field's type is checked (``"horizon": "8"`` is a one-line error)."""
+        fields = {f.name: f.type for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - set(fields))
         if unknown:
-            raise ValueError(f"unknown PolicyConfig field(s) {unknown}")
-        return cls(**d)
+            raise ValueError(f"unknown {where} field(s) {unknown}")
+        return cls(**{k: coerce(v, fields[k], f"{where} field {k!r}") for k, v in d.items()})
+
+
+def coerce(value, field_type: str, where: str):
+    """``value`` (parsed from a ``key=value`` override or read from a config file) checked against the field's
+    annotation, e.g. 'bool', 'int | None', 'list[int]', 'tuple[float, float]': a wrong type is a one-line
+    ValueError naming ``where``, never stored (a string 'False' for a bool would be truthy)."""
+    kinds = [k.strip() for k in field_type.split("|")]
+    if value is None and "None" in kinds:
+        return None
+    kind = next(k for k in kinds if k != "None")
+
+    def bad(expected: str):
+        return ValueError(f"override {where} must be {expected}, got {value!r}")
+
+    if kind == "str":
+        if isinstance(value, (dict, list)):
+            raise bad("a string")
+        return value if isinstance(value, str) else json.dumps(value)  # e.g. output_dir=2024 stays a path
+    if kind == "bool":
+        if isinstance(value, str) and value.lower() in ("true", "false"):
+            return value.lower() == "true"
+        if not isinstance(value, bool):
+            raise bad("true or false")
+        return value
+    if kind == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise bad("an integer")
+        return value
+    if kind == "float":
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise bad("a number")
+        return float(value)
+    if kind == "dict":
+        if not isinstance(value, dict):
+            raise bad('a JSON object, e.g. {"width": 128}')
+        return value
+    if kind.startswith(("list[", "tuple[")):
+        inner = [k.strip() for k in kind[kind.index("[") + 1 : -1].split(",")]
+        if not isinstance(value, list) or (kind.startswith("tuple[") and len(value) != len(inner)):
+            size = f"{len(inner)} " if kind.startswith("tuple[") else ""
+            raise bad(f"a JSON list of {size}{inner[0]}s, e.g. [{', '.join(['1'] * max(len(inner), 1))}]")
+        return [coerce(v, inner[min(i, len(inner) - 1)], f"{where}[{i}]") for i, v in enumerate(value)]
+    return value  # an annotation this function does not know: the part's own validation decides

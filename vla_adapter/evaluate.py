@@ -33,6 +33,7 @@ instability, a non-finite action) records the episode as a failure with the erro
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 import os
@@ -44,6 +45,7 @@ import numpy as np
 from vla_adapter.envs import parse_suite
 
 EPISODES_FILE = "episodes.jsonl"
+SETTINGS_FILE = "eval_settings.json"  # what every episode of an output folder shares: checkpoint digest, settings
 LIBERO_OBJECT_STATE_DIM = 14  # the generator's observation.environment_state: object pose (7) + basket pose (7)
 
 
@@ -103,11 +105,48 @@ def portable_path(path: str | Path) -> str:
 
 
 def _key(rec: dict) -> tuple:
-    return rec["checkpoint"], rec["suite"], str(rec["task"]), rec["episode"], rec["num_steps"], rec["seed"]
+    """One episode of an output folder (whose checkpoint and settings are fixed by its eval_settings.json)."""
+    return rec["suite"], str(rec["task"]), rec["episode"], rec["num_steps"], rec["seed"]
+
+
+def checkpoint_digest(ckpt: str | Path) -> str:
+    """The checkpoint's identity: sha256 (first 16 hex digits) of its files' relative names and bytes, so a
+    folder's results name what was evaluated wherever the checkpoint lies and whatever it is called."""
+    root, h = Path(ckpt), hashlib.sha256()
+    for path in sorted(p for p in root.rglob("*") if p.is_file()):
+        h.update(path.relative_to(root).as_posix().encode() + b"\0")
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 22), b""):
+                h.update(block)
+    return h.hexdigest()[:16]
+
+
+def check_settings(out: Path, settings: dict) -> None:
+    """One-line refusal when ``out`` holds episodes of another checkpoint or other settings (nothing written);
+    else records the settings (first use of the folder)."""
+    path = out / SETTINGS_FILE
+    if path.is_file():
+        old = json.loads(path.read_text())
+        diff = [f"{k} {old.get(k)!r} here, {v!r} now" for k, v in settings.items() if old.get(k) != v]
+        if diff:
+            raise ValueError(
+                f"{out} holds episodes of other settings ({'; '.join(diff)}); pass another --out, or delete it"
+            )
+        return
+    if (out / EPISODES_FILE).is_file() and (out / EPISODES_FILE).stat().st_size:
+        raise ValueError(
+            f"{out} holds episodes without {SETTINGS_FILE} (an older vla_adapter): their checkpoint and settings "
+            "are unknown; pass another --out, or delete it"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(settings, indent=2) + "\n")
+    os.replace(tmp, path)
 
 
 def read_episodes(out_dir: str | Path) -> list[dict]:
-    """The records of ``out_dir/episodes.jsonl``; a torn last line (an interrupted write) is dropped."""
+    """The records of ``out_dir/episodes.jsonl``, one per episode (a rerun's record of an episode replaces an
+    earlier one, e.g. a retried error); a torn last line (an interrupted write) is dropped."""
     path = Path(out_dir) / EPISODES_FILE
     if not path.is_file():
         return []
@@ -117,7 +156,13 @@ def read_episodes(out_dir: str | Path) -> list[dict]:
         # IMPORTANT: truncate in place, never rewrite: a kill during a rewrite would leave an empty file
         with path.open("r+b") as f:
             f.truncate(len(text.encode()))
-    return [json.loads(line) for line in text.splitlines() if line.strip()]
+    latest = {}
+    for line in text.splitlines():
+        if line.strip():
+            rec = json.loads(line)
+            latest.pop(_key(rec), None)  # re-inserted: the order is that of each episode's last record
+            latest[_key(rec)] = rec
+    return list(latest.values())
 
 
 def _append(path: Path, rec: dict) -> None:
@@ -195,20 +240,24 @@ def evaluate(
     import torch
 
     from vla_adapter.policy import VLAPolicy
+    from vla_adapter.train import OutputLock
 
     if episodes_per_task < 1:
         raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}")
-    steps = [int(s) for s in steps]
+    steps = list(dict.fromkeys(int(s) for s in steps))  # a repeated step count is run once
     if not steps or min(steps) < 1:
         raise ValueError(f"steps must be positive integers, got {steps}")
     if first_episode < 0:
         raise ValueError(f"first_episode must be >= 0, got {first_episode}")
     if max_steps is not None and max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    if resolution < 0:
+        raise ValueError(f"resolution must be >= 0 (0 = no camera, Meta-World), got {resolution}")
     ckpt = Path(checkpoint_dir)
     if not ckpt.is_dir():
         raise FileNotFoundError(f"checkpoint directory {str(ckpt)!r} does not exist")
     kind, task_list = parse_eval_suite(suite, tasks)
+    task_list = list(dict.fromkeys(task_list))  # a repeated task is run once
     policy = VLAPolicy.from_pretrained(ckpt, device=device).eval()
     cfg = policy.config
     append = state_layout(kind, cfg.state_dim)
@@ -224,60 +273,65 @@ def evaluate(
     fast_render = True if fast_render is None else fast_render
 
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / EPISODES_FILE
-    records = read_episodes(out)
-    done = {_key(r) for r in records}
-    ckpt_id = portable_path(ckpt)
-    base = {"checkpoint": ckpt_id, "suite": suite, "head": cfg.head, "seed": seed}
-    todo = [
-        (task, n, i)
-        for task in task_list
-        for n in steps
-        for i in range(first_episode, first_episode + episodes_per_task)
-        if _key({**base, "task": task, "episode": i, "num_steps": n}) not in done
-    ]
-    from tqdm import tqdm
+    digest = checkpoint_digest(ckpt)
+    settings = {"checkpoint_sha256": digest, "head": cfg.head, "seed": seed, "resolution": resolution,
+                "fast_render": fast_render, "max_steps": max_steps, "device": str(device)}  # fmt: skip
+    check_settings(out, settings)
+    with OutputLock(out, job="evaluation", option="--out"):  # one evaluation per folder at a time
+        path = out / EPISODES_FILE
+        records = read_episodes(out)
+        done = {_key(r) for r in records if r.get("error") is None}  # errored episodes are run again
+        base = {"checkpoint": portable_path(ckpt), "checkpoint_sha256": digest, "suite": suite, "head": cfg.head,
+                "seed": seed}  # fmt: skip
+        todo = [
+            (task, n, i)
+            for task in task_list
+            for n in steps
+            for i in range(first_episode, first_episode + episodes_per_task)
+            if _key({**base, "task": task, "episode": i, "num_steps": n}) not in done
+        ]
+        from tqdm import tqdm
 
-    bar = tqdm(total=len(todo), desc=f"eval {cfg.head} {suite}", unit="ep", disable=not progress)
-    env, env_task = None, None
-    try:
-        for task, n, i in todo:  # task-major, so one env serves all of a task's episodes
-            rec = {**base, "task": task, "episode": i, "num_steps": n, "max_steps": None, "resolution": resolution}
-            frames: list | None = [] if video else None
-            t0 = time.perf_counter()
-            try:
-                if env is None or env_task != task:
-                    if env is not None:
-                        env.close()
+        bar = tqdm(total=len(todo), desc=f"eval {cfg.head} {suite}", unit="ep", disable=not progress)
+        env, env_task = None, None
+        try:
+            for task, n, i in todo:  # task-major, so one env serves all of a task's episodes
+                rec = {**base, "task": task, "episode": i, "num_steps": n, "max_steps": None, "resolution": resolution}
+                frames: list | None = [] if video else None
+                t0 = time.perf_counter()
+                try:
+                    if env is None or env_task != task:
+                        if env is not None:
+                            env.close()
+                        env, env_task = None, None
+                        env = _make_env(kind, suite, task, resolution, seed, fast_render, cfg.image_keys)
+                        env_task = task
+                    limit = max_steps or env.max_steps
+                    rec["max_steps"] = limit
+                    torch.manual_seed(seed * 100_003 + i)  # the heads' noise, reproducible per episode
+                    rec.update(run_episode(policy, env, i, n, limit, append, frames), error=None)
+                except Exception as e:  # noqa: BLE001 - recorded, and the run goes on
+                    rec.update(success=False, error=f"{type(e).__name__}: {e}")
+                    rec.setdefault("env_steps", None)
+                    rec.setdefault("policy_ms_per_chunk", [])
+                    if env is not None:  # the simulator may be in a bad state: a fresh one for the next episode
+                        try:
+                            env.close()
+                        except Exception:  # noqa: BLE001
+                            pass
                     env, env_task = None, None
-                    env, env_task = _make_env(kind, suite, task, resolution, seed, fast_render, cfg.image_keys), task
-                limit = max_steps or env.max_steps
-                rec["max_steps"] = limit
-                torch.manual_seed(seed * 100_003 + i)  # the heads' noise, reproducible per episode
-                rec.update(run_episode(policy, env, i, n, limit, append, frames), error=None)
-            except Exception as e:  # noqa: BLE001 - recorded, and the run goes on
-                rec.update(success=False, error=f"{type(e).__name__}: {e}")
-                rec.setdefault("env_steps", None)
-                rec.setdefault("policy_ms_per_chunk", [])
-                if env is not None:  # the simulator may be in a bad state: a fresh one for the next episode
-                    try:
-                        env.close()
-                    except Exception:  # noqa: BLE001
-                        pass
-                env, env_task = None, None
-            rec["wall_s"] = round(time.perf_counter() - t0, 3)
-            if video and frames:
-                rec["video"] = _write_video(frames, out / "videos" / f"{task}_s{n}_e{i}.mp4", kind)
-            _append(path, rec)
-            records.append(rec)
-            bar.update(1)
-            bar.set_postfix(task=str(task), steps=n, success=rec["success"])
-    finally:
-        bar.close()
-        if env is not None:
-            env.close()
-    return records
+                rec["wall_s"] = round(time.perf_counter() - t0, 3)
+                if video and frames:
+                    rec["video"] = _write_video(frames, out / "videos" / f"{task}_s{n}_e{i}.mp4", kind)
+                _append(path, rec)
+                records = [r for r in records if _key(r) != _key(rec)] + [rec]
+                bar.update(1)
+                bar.set_postfix(task=str(task), steps=n, success=rec["success"])
+        finally:
+            bar.close()
+            if env is not None:
+                env.close()
+        return records
 
 
 def _write_video(frames: list, path: Path, kind: str) -> str | None:

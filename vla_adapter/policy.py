@@ -44,6 +44,11 @@ FORMAT_VERSION = 1  # bump when a saved checkpoint can no longer be read the sam
 CONFIG_FILE, WEIGHTS_FILE, STATS_FILE = "config.json", "model.safetensors", "normalization.json"
 
 
+def normalized_dims(config: PolicyConfig) -> dict[str, int]:
+    """The size of each key the normalizer handles: the action, and the state where there is one."""
+    return {config.action_key: config.action_dim, **({config.state_key: config.state_dim} if config.state_dim else {})}
+
+
 class VLAPolicy(nn.Module):
     def __init__(
         self, config: PolicyConfig, stats: dict | Normalizer | None = None, backbone: VLMBackbone | None = None
@@ -51,6 +56,13 @@ class VLAPolicy(nn.Module):
         """``stats``: normalization statistics (a Normalizer or its JSON dict); None = identity."""
         super().__init__()
         self.config = config
+        if stats is None:
+            self.normalizer = Normalizer.identity([config.state_key, config.action_key])
+        elif isinstance(stats, Normalizer):
+            self.normalizer = stats
+        else:
+            self.normalizer = Normalizer(stats, config.normalization, config.raw_dims)
+        self.normalizer.check_dims(normalized_dims(config))  # before the backbone is built
         self.backbone = backbone if backbone is not None else build_backbone(config)
         if self.backbone.layers != tuple(config.layers):
             raise ValueError(f"backbone taps {self.backbone.layers} differ from PolicyConfig.layers {config.layers}")
@@ -69,12 +81,6 @@ class VLAPolicy(nn.Module):
             )
             if config.finetune == "lora":
                 apply_lora(self.backbone, config.lora_targets, config.lora_rank, config.lora_alpha, config.lora_vision)
-        if stats is None:
-            self.normalizer = Normalizer.identity([config.state_key, config.action_key])
-        elif isinstance(stats, Normalizer):
-            self.normalizer = stats
-        else:
-            self.normalizer = Normalizer(stats, config.normalization, config.raw_dims)
         if config.finetune == "frozen":
             self.backbone.requires_grad_(False)
         if config.gradient_checkpointing:
@@ -250,8 +256,10 @@ class VLAPolicy(nn.Module):
                 f"{meta.get('vla_adapter_version', '?')}); this vla_adapter {__version__} reads "
                 f"version {FORMAT_VERSION}"
             )
-        config = PolicyConfig.from_dict(meta["policy"])
-        policy = cls(config, stats=Normalizer.load(d / STATS_FILE))
+        config = PolicyConfig.from_dict(meta["policy"], where=f"{d / CONFIG_FILE}: policy")
+        stats = Normalizer.load(d / STATS_FILE)
+        stats.check_dims(normalized_dims(config), where=str(d / STATS_FILE))  # named here, before the backbone is built
+        policy = cls(config, stats=stats)
         if config.finetune == "lora":  # adapters + head on top of the rebuilt base
             saved = load_file(str(d / WEIGHTS_FILE))
             expected = policy._saved_state().keys()

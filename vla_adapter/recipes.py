@@ -23,13 +23,13 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from vla_adapter.config import PolicyConfig
+from vla_adapter.config import PolicyConfig, coerce
 from vla_adapter.train import TrainConfig, TrainingError
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
-OBJECT_STATE = "observation.environment_state"
+OBJECT_STATE = "observation.environment_state"  # the privileged object state the scripted generator records
 # The metaworld preset's tasks, hard to trivial for a learned policy (measured with pi); make eval uses them too.
-METAWORLD_TASKS = ["reach-v3", "push-v3", "button-press-topdown-v3", "drawer-close-v3"]  # the privileged object state the scripted generator records
+METAWORLD_TASKS = ["reach-v3", "push-v3", "button-press-topdown-v3", "drawer-close-v3"]
 
 
 @dataclass
@@ -198,51 +198,8 @@ def apply_override(cfg: RecipeConfig, key: str, value) -> None:
         raise ValueError(f"unknown field {name!r} of {part_name}{hint}")
     values = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
     field_type = next(f.type for f in dataclasses.fields(obj) if f.name == name)
-    values[name] = coerce(value, field_type, f"{part_name}.{name}")
+    values[name] = coerce(value, field_type, f"override {part_name}.{name}")
     setattr(cfg, part_name, type(obj)(**values))  # validated by the part's __post_init__
-
-
-def coerce(value, field_type: str, where: str):
-    """``value`` (parsed from a ``key=value`` override) checked against the field's annotation, e.g. 'bool',
-    'int | None', 'list[int]', 'tuple[float, float]': a wrong type is a one-line ValueError, never stored (a
-    string 'False' for a bool would be truthy)."""
-    kinds = [k.strip() for k in field_type.split("|")]
-    if value is None and "None" in kinds:
-        return None
-    kind = next(k for k in kinds if k != "None")
-
-    def bad(expected: str):
-        return ValueError(f"override {where} must be {expected}, got {value!r}")
-
-    if kind == "str":
-        if isinstance(value, (dict, list)):
-            raise bad("a string")
-        return value if isinstance(value, str) else json.dumps(value)  # e.g. output_dir=2024 stays a path
-    if kind == "bool":
-        if isinstance(value, str) and value.lower() in ("true", "false"):
-            return value.lower() == "true"
-        if not isinstance(value, bool):
-            raise bad("true or false")
-        return value
-    if kind == "int":
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise bad("an integer")
-        return value
-    if kind == "float":
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise bad("a number")
-        return float(value)
-    if kind == "dict":
-        if not isinstance(value, dict):
-            raise bad('a JSON object, e.g. {"width": 128}')
-        return value
-    if kind.startswith(("list[", "tuple[")):
-        inner = [k.strip() for k in kind[kind.index("[") + 1 : -1].split(",")]
-        if not isinstance(value, list) or (kind.startswith("tuple[") and len(value) != len(inner)):
-            size = f"{len(inner)} " if kind.startswith("tuple[") else ""
-            raise bad(f"a JSON list of {size}{inner[0]}s, e.g. [{', '.join(['1'] * max(len(inner), 1))}]")
-        return [coerce(v, inner[min(i, len(inner) - 1)], f"{where}[{i}]") for i, v in enumerate(value)]
-    return value  # an annotation this function does not know: the part's own validation decides
 
 
 def name_in(obj, name: str) -> bool:

@@ -79,6 +79,10 @@ class TrainingError(RuntimeError):
     """A run that cannot start or must stop; the message is one line for the user."""
 
 
+class FolderInUseError(TrainingError, ValueError):
+    """Another live process holds the folder's lock (a set-up error: one line, exit status 2)."""
+
+
 class GlobalOrder:
     """Sample ``position`` -> dataset index: epoch e = position // n uses a fixed permutation drawn from (seed, e)."""
 
@@ -188,11 +192,12 @@ def drop_replaced(cfg: TrainConfig) -> None:
 
 
 class OutputLock:
-    """``<output_dir>/.lock`` (the owner's pid) for the main process: a second training on the same folder is
-    refused in one line; a lock left by a dead process is taken over."""
+    """``<output_dir>/.lock`` (the owner's pid) for the main process: a second training (or evaluation, ``job``)
+    on the same folder is refused in one line; a lock left by a dead process is taken over."""
 
-    def __init__(self, output_dir: str | Path):
+    def __init__(self, output_dir: str | Path, job: str = "training", option: str = "--output-dir"):
         self.path = Path(output_dir) / ".lock"
+        self.job, self.option = job, option  # named in the refusal
 
     def __enter__(self):
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -205,16 +210,16 @@ class OutputLock:
                 except (OSError, ValueError):
                     pid = 0
                 if pid and _alive(pid):
-                    raise TrainingError(
-                        f"{self.path.parent} is in use by another training (pid {pid}); wait for it or use another "
-                        "--output-dir"
+                    raise FolderInUseError(
+                        f"{self.path.parent} is in use by another {self.job} (pid {pid}); wait for it or use another "
+                        f"{self.option}"
                     ) from None
                 self.path.unlink(missing_ok=True)  # stale: its process is gone
                 continue
             with os.fdopen(fd, "w") as f:
                 f.write(str(os.getpid()))
             return self
-        raise TrainingError(f"could not take {self.path}; remove it if no training uses {self.path.parent}")
+        raise TrainingError(f"could not take {self.path}; remove it if no {self.job} uses {self.path.parent}")
 
     def __exit__(self, *exc):
         self.path.unlink(missing_ok=True)

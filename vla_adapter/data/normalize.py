@@ -37,6 +37,20 @@ class Normalizer:
                 if bad:
                     raise ValueError(f"statistic {key}.{s} holds non-finite values {bad[:3]}")
 
+    def check_dims(self, dims: dict[str, int], where: str = "normalization") -> None:
+        """One-line error where a normalized key's statistics do not have that key's size (e.g. a
+        normalization.json of another dataset beside a checkpoint)."""
+        for key, size in dims.items():
+            mode = self.modes.get(key, "identity")
+            for s in _NEEDS[mode]:
+                n = len(self.stats[key][s])
+                if n != size:
+                    raise ValueError(f"{where}: statistics {key}.{s} have {n} dims, the policy's {key} has {size}")
+        for key, dims_ in self.raw_dims.items():
+            bad = [i for i in dims_ if key in dims and not 0 <= i < dims[key]]
+            if bad:
+                raise ValueError(f"{where}: raw_dims of {key!r} {bad} are outside its {dims[key]} dims")
+
     @classmethod
     def identity(cls, keys) -> Normalizer:
         return cls({}, {k: "identity" for k in keys})
