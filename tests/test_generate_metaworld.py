@@ -7,7 +7,7 @@ import pytest
 
 from vla_adapter.data import ChunkedDataset, LeRobotDataset, collate, compute_stats, load_stats
 from vla_adapter.data.generate import generate
-from vla_adapter.envs.metaworld import instruction
+from vla_adapter.envs.metaworld import MetaWorldEnv, instruction
 
 
 def test_metaworld_generate_read_back_and_resume(tmp_path):
@@ -24,7 +24,11 @@ def test_metaworld_generate_read_back_and_resume(tmp_path):
     assert frame["task"] == instruction("push-v3") == "push the puck to the goal"
     assert ds[len(ds) - 1]["task"] == "reach to the goal position"
     assert all(ep["success"] for ep in ds.episodes.values())
-    assert np.abs(ds.action).max() <= 1.0
+    # DART-style: the expert's own action is recorded (unclipped), not the noisy one that was executed
+    env = MetaWorldEnv("push-v3", seed=0)
+    env.reset(0)
+    assert np.allclose(ds.action[0], env.expert_action())
+    env.close()
     meta = json.loads((out / "meta/generation.json").read_text())
     rec = meta["tasks"]["push-v3"]
     assert rec["success_rate"] == rec["successes"] / rec["attempts"] > 0 and rec["kept_frames"] == len(

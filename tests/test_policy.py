@@ -86,6 +86,29 @@ def test_predict_chunk_runs_backbone_once_and_unnormalizes(policy):
     assert torch.allclose(chunk, raw * (torch.tensor(st["std"]) + 1e-6) + torch.tensor(st["mean"]), atol=1e-5)
 
 
+def test_discrete_action_dims_snap_to_the_values_of_the_data():
+    """A gripper command the data hold as a few values (discrete_values finds them) is predicted as the nearest
+    of them; the other dims are untouched. (Meta-World reach failed when a predicted 0.05 grab effort, where
+    the expert sends 0, slowly closed the fingers and moved the tool centre off the goal.)"""
+    from vla_adapter.data.stats import discrete_values
+
+    data = torch.randn(50, A).numpy()
+    data[:, 1] = [0.0, 0.6, 1.0] * 16 + [0.0, 1.0]
+    data[:, 2] = [-1.0, 1.0] * 25
+    values = discrete_values(data)
+    assert values == {"1": [0.0, 0.6, 1.0], "2": [-1.0, 1.0]}
+    torch.manual_seed(0)
+    free, snapped = make_policy().eval(), make_policy(action_values=values).eval()
+    obs, noise = make_batch(with_action=False), torch.randn(B, H, A)
+    raw, chunk = free.predict_action_chunk(obs, noise=noise), snapped.predict_action_chunk(obs, noise=noise)
+    for d, vals in values.items():
+        nearest = torch.tensor(vals)[(raw[..., int(d), None] - torch.tensor(vals)).abs().argmin(-1)]
+        assert torch.equal(chunk[..., int(d)], nearest)
+    assert torch.equal(chunk[..., [0, *range(3, A)]], raw[..., [0, *range(3, A)]])
+    with pytest.raises(ValueError, match="action_values: dims"):
+        PolicyConfig(action_values={str(A): [0.0, 1.0]})
+
+
 def test_select_action_queue(policy):
     policy.eval()
     policy.reset()

@@ -89,6 +89,7 @@ def test_each_recipe_runs_a_few_steps(script, datasets, tmp_path):
     else:  # 8-d robot state + 14-d privileged object state (append_object_state in the debug preset)
         assert (policy.config.action_dim, policy.config.state_dim) == (7, 22)
         assert "privileged object state appended" in out.stdout
+        assert policy.config.action_values == {"6": [-1.0, 1.0]}  # the gripper command: predictions snap to it
 
 
 @pytest.mark.slow

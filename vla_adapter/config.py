@@ -46,6 +46,9 @@ class PolicyConfig:
         default_factory=lambda: {"observation.state": "mean_std", "action": "mean_std"}
     )  # mode per key: 'mean_std' | 'min_max' | 'quantile' | 'identity'
     raw_dims: dict = field(default_factory=dict)  # dims per key left in robot units, e.g. {"action": [6]}
+    # action dims that take a few values in the data (a gripper command: {"6": [-1.0, 1.0]}): a predicted value
+    # snaps to the nearest of them (the recipes fill it from the data, see data.stats.discrete_values)
+    action_values: dict = field(default_factory=dict)
     seed: int = 0  # seed of the random-init weights
 
     def __post_init__(self):
@@ -74,6 +77,12 @@ class PolicyConfig:
             raise ValueError("PolicyConfig.layers must name at least one backbone layer")
         self.layers = [int(i) for i in self.layers]
         self.image_keys = list(self.image_keys)
+        self.action_values = {str(d): sorted(float(v) for v in vals) for d, vals in self.action_values.items()}
+        bad = [d for d, vals in self.action_values.items() if not d.isdigit() or int(d) >= self.action_dim or not vals]
+        if bad:
+            raise ValueError(
+                f"PolicyConfig.action_values: dims {bad} are not action dims 0..{self.action_dim - 1} with values"
+            )
         for key, mode in self.normalization.items():
             if mode not in NORM_MODES:
                 raise ValueError(f"PolicyConfig.normalization[{key!r}] must be one of {NORM_MODES}, got {mode!r}")

@@ -44,6 +44,17 @@ FORMAT_VERSION = 1  # bump when a saved checkpoint can no longer be read the sam
 CONFIG_FILE, WEIGHTS_FILE, STATS_FILE = "config.json", "model.safetensors", "normalization.json"
 
 
+def snap(chunk: torch.Tensor, action_values: dict) -> torch.Tensor:
+    """(..., A) with each dim of ``action_values`` moved to the nearest of its values (a gripper command)."""
+    if not action_values:
+        return chunk
+    chunk = chunk.clone()
+    for d, vals in action_values.items():
+        v = torch.tensor(vals, dtype=chunk.dtype, device=chunk.device)
+        chunk[..., int(d)] = v[(chunk[..., int(d), None] - v).abs().argmin(-1)]
+    return chunk
+
+
 def normalized_dims(config: PolicyConfig) -> dict[str, int]:
     """The size of each key the normalizer handles: the action, and the state where there is one."""
     return {config.action_key: config.action_dim, **({config.state_key: config.state_dim} if config.state_dim else {})}
@@ -200,7 +211,7 @@ class VLAPolicy(nn.Module):
         features = self.encode(obs)
         t1 = self._clock()
         chunk = self.head.sample_actions(features, self._state(obs), num_steps=num_steps, noise=noise)
-        chunk = self.normalizer.unnormalize(self.config.action_key, chunk)
+        chunk = snap(self.normalizer.unnormalize(self.config.action_key, chunk), self.config.action_values)
         self.last_timing = {"backbone_ms": (t1 - t0) * 1e3, "head_ms": (self._clock() - t1) * 1e3}
         return chunk
 

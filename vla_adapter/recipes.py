@@ -247,7 +247,7 @@ def load_data(cfg: RecipeConfig):
     from vla_adapter.data.chunking import ChunkedDataset
     from vla_adapter.data.generate import generate
     from vla_adapter.data.lerobot import ACTION, STATE, LeRobotDataset
-    from vla_adapter.data.stats import compute_stats, save_stats
+    from vla_adapter.data.stats import compute_stats, discrete_values, save_stats
 
     data, pol = cfg.data, cfg.policy
     if data.dataset:
@@ -284,7 +284,10 @@ def load_data(cfg: RecipeConfig):
     state_dim = len(stats[STATE]["mean"])
     action_dim = len(stats[ACTION]["mean"])
     raw_dims = pol.raw_dims or {ACTION: binary[ACTION]}  # binary dims (a +-1 gripper) stay in robot units
-    policy_cfg = dataclasses.replace(pol, action_dim=action_dim, state_dim=state_dim, raw_dims=raw_dims)
+    action_values = pol.action_values or discrete_values(ds.action)  # predictions snap to a gripper's commands
+    policy_cfg = dataclasses.replace(
+        pol, action_dim=action_dim, state_dim=state_dim, raw_dims=raw_dims, action_values=action_values
+    )
     chunked = ChunkedDataset(ds, horizon=pol.horizon, image_keys=pol.image_keys, state_keys=state_keys)
     return chunked, stats, policy_cfg
 

@@ -9,9 +9,10 @@ cameras asked for (default both) at ``resolution`` rotated 180 degrees (see ``en
 the 7-d action, the instruction, and the privileged ``observation.environment_state`` (target object pos + xyzw
 quat, basket pos + quat: 14-d); with ``noise`` > 0 the executed motion is perturbed and the expert's own action
 recorded (DART-style, see ``rollout_libero``). Meta-World: attempt k of a task uses the MT1 benchmark's
-goal/object positions k mod 50 (drawn with ``seed``), the benchmark's expert with optional Gaussian action noise
-(std ``noise``, then clipped to [-1, 1]), the 39-d observation as state, the 4-d action, the ``corner`` camera
-when ``resolution`` > 0; an episode ends at the first ``info["success"]``. Only successful episodes are kept.
+goal/object positions k mod 50 (drawn with ``seed``), the benchmark's expert (with ``noise``, DART-style as for
+LIBERO: the executed action perturbed, the expert's recorded), the 39-d observation as state, the 4-d action, the
+``corner`` camera when ``resolution`` > 0; an episode ends at the first ``info["success"]``. Only successful
+episodes are kept.
 
 ``meta/normalization_stats.json`` gets the statistics of the whole dataset at the end of every run, and
 ``meta/generation.json`` holds per task: attempts, successes, the expert's success rate, kept episodes
@@ -116,17 +117,24 @@ def rollout_libero(
 
 
 def rollout_metaworld(env, episode: int, noise: float, noise_seed: int = 0, record: bool = True):
-    """One expert episode on the benchmark's positions ``episode`` (mod 50): (frames or None, success, steps)."""
+    """One expert episode on the benchmark's positions ``episode`` (mod 50): (frames or None, success, steps).
+
+    ``noise`` > 0 (DART-style, as LIBERO): the executed action gets Gaussian noise of that std (clipped to
+    [-1, 1]) and the expert's own action is recorded, so the data show how to recover, not how to be noisy.
+    IMPORTANT: the expert's action is recorded unclipped (the env clips it): a policy that undershoots a
+    saturated command by some margin still executes it at full strength. Trained on the clipped actions, the
+    metaworld preset's flow_inn@1 fell from 9/13 to 0/13 on push and 13/13 to 7/13 on drawer-close."""
     obs = env.reset(episode)
     rng = np.random.default_rng(noise_seed)
     frames, steps, success = [], 0, False
     while steps < env.max_steps and not success:
         action = env.expert_action()
+        executed = action
         if noise:
-            action = np.clip(action + rng.normal(0.0, noise, action.shape), -1.0, 1.0).astype(np.float32)
+            executed = np.clip(action + rng.normal(0.0, noise, action.shape), -1.0, 1.0).astype(np.float32)
         if record:
             frames.append({**obs, "action": action})
-        obs, _, success, _ = env.step(action)
+        obs, _, success, _ = env.step(executed)
         steps += 1
     return (_stack(frames) if record and frames else None), success, steps
 
@@ -218,6 +226,8 @@ def generate(
     gen_path = out / GENERATION_FILE
     gen = json.loads(gen_path.read_text()) if gen_path.is_file() else {}
     args = {"suite": suite, "resolution": resolution, "seed": seed, "noise": noise}
+    if kind == "metaworld" and noise:  # older noisy Meta-World datasets recorded the noisy action: refused
+        args["noise_recorded"] = "expert"
     if kind == "libero" and cameras != check_cameras(None):  # (datasets with both cameras keep their old args)
         args["cameras"] = cameras
     if gen and gen.get("args") != args:

@@ -103,6 +103,18 @@ def compute_stats(dataset, keys: list[str] | None = None, batch_frames: int = 40
     return {k: r.result() for k, r in running.items()}, {k: r.binary_dims() for k, r in running.items()}
 
 
+def discrete_values(x: np.ndarray, max_values: int = 3) -> dict[str, list[float]]:
+    """{dim: its values} for the dims of (N, D) ``x`` that take between 2 and ``max_values`` distinct values
+    (a scripted gripper command: open/close, or Meta-World's 0 / 0.6 / 1 grab efforts), as
+    ``PolicyConfig.action_values`` wants them."""
+    out = {}
+    for d in range(x.shape[1]):
+        vals = np.unique(np.round(np.asarray(x[:, d], dtype=np.float64), 6))
+        if 2 <= len(vals) <= max_values:
+            out[str(d)] = [float(v) for v in vals]
+    return out
+
+
 def save_stats(stats: dict, root: str | Path) -> Path:
     path = Path(root) / STATS_FILE
     path.parent.mkdir(parents=True, exist_ok=True)
