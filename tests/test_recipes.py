@@ -1,5 +1,6 @@
 """The recipes: presets, overrides, a few-step run of each script on a tiny generated dataset, bad input."""
 
+import math
 import os
 import subprocess
 import sys
@@ -173,3 +174,19 @@ def test_overrides_are_type_checked_before_anything_is_stored():
     ]:
         with pytest.raises(ValueError, match=says):
             parse_args([pair], "pi")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("finetune", ["frozen", "full"])
+def test_the_main_recipe_trains_under_bf16_autocast(finetune, datasets, tmp_path):
+    """Issue 11: `train.mixed_precision=bf16` (what 'auto' picks on a bf16 GPU) trains the flow+INN head on CPU,
+    on cached features (frozen) and through the backbone (full): the INN round trip runs in fp32 inside."""
+    args = [str(RECIPES / "libero_flow_inn.py"), "--preset", "debug", "--dataset", str(datasets / "libero"),
+            "--output-dir", str(tmp_path / "out"), "--max-steps", "3", "train.batch_size=2", "policy.image_size=32",
+            "train.mixed_precision=bf16", f"policy.finetune={finetune}"]  # fmt: skip
+    out = run_script(args)
+    assert out.returncode == 0, out.stderr[-3000:]
+    losses = [
+        float(line.split("final loss ")[1].split(";")[0]) for line in out.stdout.splitlines() if "final loss" in line
+    ]
+    assert len(losses) == 1 and math.isfinite(losses[0])
