@@ -249,3 +249,25 @@ def test_eval_refuses_set_ups_it_cannot_run(tmp_path, capsys):
     (ckpt / "config.json").write_text(json.dumps(meta))
     assert cli_main(argv) == 2
     assert "config.json: policy field 'horizon' must be an integer, got '8'" in capsys.readouterr().err
+
+
+def test_a_checkpoint_cannot_ask_to_run_code(tmp_path, capsys):
+    """Issue 12 #13: `trust_remote_code` in a checkpoint's config.json is refused in one line unless the user
+    passes it; the backbone folder's code (which would write a marker) never runs."""
+    from vla_adapter import VLAPolicy
+
+    ckpt = _save(tmp_path, "mw", action_dim=4, state_dim=39, image_keys=MW_IMAGE)
+    code = tmp_path / "evil_backbone"
+    code.mkdir()
+    marker = tmp_path / "ran"
+    (code / "modeling_evil.py").write_text(f"open({str(marker)!r}, 'w').write('x')\n")
+    (code / "config.json").write_text(json.dumps({"model_type": "evil", "auto_map": {"AutoConfig": "modeling_evil.C"}}))
+    meta = json.loads((ckpt / "config.json").read_text())
+    meta["policy"].update(backbone=str(code), backbone_options={"trust_remote_code": True})
+    (ckpt / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="asks for trust_remote_code"):
+        VLAPolicy.from_pretrained(ckpt)
+    argv = ["eval", "--checkpoint", str(ckpt), "--suite", "metaworld:reach-v3", "--episodes-per-task", "1",
+            "--out", str(tmp_path / "o")]  # fmt: skip
+    assert cli_main(argv) == 2
+    assert "asks for trust_remote_code" in capsys.readouterr().err and not marker.exists()

@@ -81,6 +81,7 @@ def _eval(args) -> int:
             args.checkpoint, args.suite, tasks, args.episodes_per_task, steps=steps or [], out_dir=args.out,
             seed=args.seed, video=args.video, fast_render=not args.full_render, resolution=args.resolution,
             max_steps=args.max_steps, device=args.device, first_episode=args.first_episode,
+            trust_remote_code=args.trust_remote_code,
         )  # fmt: skip
     except (ValueError, KeyError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -106,7 +107,7 @@ def _eval_run(args, tasks, steps) -> int:
         evaluate(
             policy_dir, args.suite, tasks, args.episodes_per_task, steps=steps or [], out_dir=out, seed=args.seed,
             video=args.video, fast_render=not args.full_render, resolution=args.resolution, max_steps=args.max_steps,
-            device=args.device, first_episode=args.first_episode,
+            device=args.device, first_episode=args.first_episode, trust_remote_code=args.trust_remote_code,
         )  # fmt: skip
         rows += [{**r, "train_step": train_step} for r in summarize(out)]
     md, csv_path, png = write_curve(rows, args.out)
@@ -186,6 +187,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--video", action="store_true", help="also write a video per episode (mp4; gif without ffmpeg)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument(
+        "--trust-remote-code", action="store_true", help="let the checkpoint's backbone run its own Python (read it)"
+    )
     p.set_defaults(func=_eval)
     p = sub.add_parser("eval-matrix", help="make eval: train (or reuse) every head, evaluate at each step count")
     p.add_argument("--preset", default="full", help="full (make eval, ~41 min on 2 cores) or quick (~7 min)")

@@ -227,6 +227,7 @@ def evaluate(
     max_steps: int | None = None,
     device: str = "cpu",
     first_episode: int = 0,
+    trust_remote_code: bool = False,
 ) -> list[dict]:
     """Runs every (task, num_steps, episode) not yet in ``out_dir/episodes.jsonl``; returns all its records.
 
@@ -236,6 +237,7 @@ def evaluate(
     also writes ``out_dir/videos/<task>_s<N>_e<i>.mp4`` (``.gif`` without imageio-ffmpeg) of the first
     camera (every step rendered). ``first_episode``: episodes ``first_episode ..`` (LIBERO init states /
     Meta-World positions), e.g. past the ones a generated training set used, to evaluate on held-out starts.
+    ``trust_remote_code``: see ``VLAPolicy.from_pretrained`` (never taken from the checkpoint's files).
     """
     import torch
 
@@ -258,7 +260,7 @@ def evaluate(
         raise FileNotFoundError(f"checkpoint directory {str(ckpt)!r} does not exist")
     kind, task_list = parse_eval_suite(suite, tasks)
     task_list = list(dict.fromkeys(task_list))  # a repeated task is run once
-    policy = VLAPolicy.from_pretrained(ckpt, device=device).eval()
+    policy = VLAPolicy.from_pretrained(ckpt, device=device, trust_remote_code=trust_remote_code).eval()
     cfg = policy.config
     append = state_layout(kind, cfg.state_dim)
     from vla_adapter.envs import libero, metaworld

@@ -252,7 +252,11 @@ class VLAPolicy(nn.Module):
         return d
 
     @classmethod
-    def from_pretrained(cls, directory: str | Path, device: str | torch.device = "cpu") -> VLAPolicy:
+    def from_pretrained(
+        cls, directory: str | Path, device: str | torch.device = "cpu", trust_remote_code: bool = False
+    ) -> VLAPolicy:
+        """``trust_remote_code``: the user's own permission to run the backbone folder's Python; a checkpoint
+        file asking for it is refused without it (a downloaded checkpoint must not run code on its say-so)."""
         d = Path(directory)
         if not d.is_dir():
             raise FileNotFoundError(f"checkpoint directory {str(d)!r} does not exist")
@@ -268,6 +272,13 @@ class VLAPolicy(nn.Module):
                 f"version {FORMAT_VERSION}"
             )
         config = PolicyConfig.from_dict(meta["policy"], where=f"{d / CONFIG_FILE}: policy")
+        if config.backbone_options.get("trust_remote_code") and not trust_remote_code:
+            raise ValueError(
+                f"{d / CONFIG_FILE} asks for trust_remote_code: loading it would run the Python of backbone "
+                f"{config.backbone!r}; read that code, then pass trust_remote_code=True (--trust-remote-code)"
+            )
+        if not trust_remote_code:
+            config.backbone_options.pop("trust_remote_code", None)
         stats = Normalizer.load(d / STATS_FILE)
         stats.check_dims(normalized_dims(config), where=str(d / STATS_FILE))  # named here, before the backbone is built
         policy = cls(config, stats=stats)
