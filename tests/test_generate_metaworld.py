@@ -63,6 +63,10 @@ def test_metaworld_generate_read_back_and_resume(tmp_path):
     assert ds.episodes[2]["task_id"] == "push-v3" and ds.episodes[2]["attempt"] >= 1
     with pytest.raises(ValueError, match="was generated with"):
         generate("metaworld:push-v3,reach-v3", 2, out, resolution=64, progress=False)
+    before = (out / "meta/episodes.jsonl").read_text()
+    with pytest.raises(ValueError, match=r"was generated with fast_render True \(now False\)"):  # other pixels
+        generate("metaworld:push-v3,reach-v3", 3, out, resolution=32, noise=0.05, fast_render=False, progress=False)
+    assert (out / "meta/episodes.jsonl").read_text() == before  # nothing mixed in
 
 
 def test_metaworld_without_camera(tmp_path):

@@ -230,8 +230,13 @@ def generate(
         args["noise_recorded"] = "expert"
     if kind == "libero" and cameras != check_cameras(None):  # (datasets with both cameras keep their old args)
         args["cameras"] = cameras
-    if gen and gen.get("args") != args:
-        raise ValueError(f"{out} was generated with {gen.get('args')}; rerun with those arguments or use a new --out")
+    old = dict(gen.get("args", {}))
+    if gen and "fast_render" not in old:  # written before the render mode was recorded: adopted as given now
+        old["fast_render"] = gen["args"]["fast_render"] = fast_render
+    args["fast_render"] = fast_render  # the pixels differ between render modes: a dataset keeps one
+    if gen and old != args:
+        diff = ", ".join(f"{k} {old.get(k)!r} (now {v!r})" for k, v in args.items() if old.get(k) != v)
+        raise ValueError(f"{out} was generated with {diff}; rerun with those arguments or use a new --out")
     writer = LeRobotWriter(out, fps=fps, features=features, robot_type=robot)
     gen.setdefault("args", args)
     per_task = gen.setdefault("tasks", {})
