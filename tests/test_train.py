@@ -50,6 +50,12 @@ def test_refuses_another_runs_output_dir_and_mismatched_resume(tmp_path):
         train_tiny.run(str(tmp_path), {"max_steps": 2, "resume": True}, head="pi", finetune="frozen")
     with pytest.raises(TrainingError, match="no checkpoint"):
         train_tiny.run(str(tmp_path / "empty"), {"resume": True}, finetune="frozen")
+    # issue 12 #9: the restored optimizer would keep the old settings while the new ones were recorded
+    for change, what in [({"weight_decay": 0.5}, "weight_decay 0.01 -> 0.5"), ({"warmup_steps": 7}, "warmup_steps"),
+                         ({"betas": (0.8, 0.9)}, r"betas \[0.9, 0.95\] -> \(0.8, 0.9\)")]:  # fmt: skip
+        with pytest.raises(TrainingError, match=f"other optimizer settings .*{what}"):
+            train_tiny.run(str(tmp_path), {"max_steps": 2, "resume": True, **change}, finetune="frozen")
+    train_tiny.run(str(tmp_path), {"max_steps": 2, "resume": True}, finetune="frozen")  # more steps: fine
     train_tiny.run(str(tmp_path), {"max_steps": 1, "overwrite": True}, finetune="frozen")  # --overwrite starts over
 
 

@@ -11,6 +11,7 @@ processes or accumulation steps, and a resumed run continues exactly where the c
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import shutil
@@ -235,6 +236,10 @@ def _alive(pid: int) -> bool:
     return True
 
 
+RESUME_FIXED = ("head_lr", "backbone_lr", "weight_decay", "betas", "warmup_steps", "min_lr_ratio", "grad_clip",
+                "ema_decay")  # fmt: skip
+
+
 def check_resume_compatible(resume_from: Path, policy: VLAPolicy, cfg: TrainConfig, world: int) -> dict:
     state = ckpt.read_json(resume_from / "state.json")
     saved = state["policy"]
@@ -249,6 +254,20 @@ def check_resume_compatible(resume_from: Path, policy: VLAPolicy, cfg: TrainConf
         raise TrainingError(
             f"{resume_from} was trained with ema_decay={state['train']['ema_decay']}; resume with EMA "
             f"{'on' if state['train']['ema_decay'] else 'off'} as well"
+        )
+    # The optimizer and scheduler states carry these (a resumed AdamW keeps its groups' learning rates): a changed
+    # value would be recorded but not applied. max_steps may change (the cosine schedule then stretches).
+    ours = {**dataclasses.asdict(cfg), "head_lr": policy.config.head_lr, "backbone_lr": policy.config.backbone_lr}
+    theirs = {**state["train"], "head_lr": saved.get("head_lr"), "backbone_lr": saved.get("backbone_lr")}
+    changed = [
+        f"{k} {theirs[k]!r} -> {ours[k]!r}"
+        for k in RESUME_FIXED
+        if k in theirs and json.loads(json.dumps(theirs[k])) != json.loads(json.dumps(ours[k]))
+    ]
+    if changed:
+        raise TrainingError(
+            f"{resume_from} was trained with other optimizer settings ({', '.join(changed)}); resume with the "
+            "run's own, or start a new --output-dir"
         )
     return state
 
