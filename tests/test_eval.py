@@ -271,3 +271,23 @@ def test_a_checkpoint_cannot_ask_to_run_code(tmp_path, capsys):
             "--out", str(tmp_path / "o")]  # fmt: skip
     assert cli_main(argv) == 2
     assert "asks for trust_remote_code" in capsys.readouterr().err and not marker.exists()
+
+
+def test_eval_defaults_to_what_the_checkpoint_trained_on_and_warns(tmp_path, capsys):
+    """Issue 12 #7: a checkpoint records its training data (recipes.describe_data); the evaluator takes its
+    resolution and render mode from there and warns when told otherwise or when episodes are not held out."""
+    from vla_adapter import VLAPolicy
+
+    policy = make_policy("pi", action_dim=4, state_dim=39, image_keys=MW_IMAGE)
+    policy.training_data = {"resolution": 32, "fast_render": True, "train_starts": {"reach-v3": [0, 1]}}
+    ckpt = policy.save_pretrained(tmp_path / "mw")
+    assert VLAPolicy.from_pretrained(ckpt).training_data == policy.training_data
+    recs = evaluate(ckpt, "metaworld:reach-v3", None, 2, steps=[1], out_dir=tmp_path / "a", max_steps=2, progress=False)
+    assert {r["resolution"] for r in recs} == {32}
+    err = capsys.readouterr().err
+    assert "episodes [0, 1] of task reach-v3 start where the training data did: not held out" in err
+    evaluate(ckpt, "metaworld:reach-v3", None, 1, steps=[1], out_dir=tmp_path / "b", max_steps=2, progress=False,
+             first_episode=2, resolution=48, fast_render=False)  # fmt: skip
+    err = capsys.readouterr().err
+    assert "trained on data with resolution=32; evaluating with 48" in err and "fast_render=True" in err
+    assert "not held out" not in err

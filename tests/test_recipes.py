@@ -91,6 +91,8 @@ def test_each_recipe_runs_a_few_steps(script, datasets, tmp_path):
         assert (policy.config.action_dim, policy.config.state_dim) == (7, 22)
         assert "privileged object state appended" in out.stdout
         assert policy.config.action_values == {"6": [-1.0, 1.0]}  # the gripper command: predictions snap to it
+        data = policy.training_data  # what the evaluator defaults to and warns against
+        assert (data["resolution"], data["train_starts"], data["append_object_state"]) == (32, {"0": [0]}, True)
 
 
 @pytest.mark.slow

@@ -64,6 +64,11 @@ def _int_list(text: str | None, flag: str) -> list[int] | None:
         raise ValueError(f"{flag} must be comma-separated integers, got {text!r}") from None
 
 
+def _render(args) -> bool | None:
+    """--full-render given: False (MSAA/shadows on); else None = as the checkpoint's training data."""
+    return False if args.full_render else None
+
+
 def _eval(args) -> int:
     from pathlib import Path
 
@@ -79,7 +84,7 @@ def _eval(args) -> int:
             return _eval_run(args, tasks, steps)
         evaluate(
             args.checkpoint, args.suite, tasks, args.episodes_per_task, steps=steps or [], out_dir=args.out,
-            seed=args.seed, video=args.video, fast_render=not args.full_render, resolution=args.resolution,
+            seed=args.seed, video=args.video, fast_render=_render(args), resolution=args.resolution,
             max_steps=args.max_steps, device=args.device, first_episode=args.first_episode,
             trust_remote_code=args.trust_remote_code,
         )  # fmt: skip
@@ -106,7 +111,7 @@ def _eval_run(args, tasks, steps) -> int:
         print(f"checkpoint step {train_step}: {policy_dir}")
         evaluate(
             policy_dir, args.suite, tasks, args.episodes_per_task, steps=steps or [], out_dir=out, seed=args.seed,
-            video=args.video, fast_render=not args.full_render, resolution=args.resolution, max_steps=args.max_steps,
+            video=args.video, fast_render=_render(args), resolution=args.resolution, max_steps=args.max_steps,
             device=args.device, first_episode=args.first_episode, trust_remote_code=args.trust_remote_code,
         )  # fmt: skip
         rows += [{**r, "train_step": train_step} for r in summarize(out)]
@@ -175,8 +180,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes-per-task", type=int, required=True, help="episodes per task and step count")
     p.add_argument("--steps", default="1,2,4,10", help="comma-separated inference step counts")
     p.add_argument("--out", required=True, help="results folder; an existing one is continued (resumable)")
-    p.add_argument("--resolution", type=int, default=64, help="the training data's camera resolution (RxR)")
-    p.add_argument("--full-render", action="store_true", help="MSAA/shadows on (for data generated without them)")
+    p.add_argument(
+        "--resolution",
+        type=int,
+        default=None,
+        help="camera images are RxR (default: the checkpoint's training data, 64 if unrecorded)",
+    )
+    p.add_argument(
+        "--full-render",
+        action="store_true",
+        help="MSAA/shadows on (default: as the checkpoint's training data was rendered, fast if unrecorded)",
+    )
     p.add_argument("--seed", type=int, default=0, help="Meta-World positions and the heads' noise")
     p.add_argument("--max-steps", type=int, default=None, help="override the suite's max steps per episode")
     p.add_argument(

@@ -19,8 +19,8 @@ Protocol (the constants live in ``envs/libero.py`` and ``envs/metaworld.py``):
 
 The observation the policy sees is built as the training data stored it, by ``policy_observation``: the
 wrappers' images (same rotation/flip) at ``resolution`` (IMPORTANT: the *dataset's* camera resolution, not
-``PolicyConfig.image_size``, which the processor resizes to; the checkpoint does not record it, so give the
-one the data were generated with: 64 for the embedded default), and the robot state with the privileged
+``PolicyConfig.image_size``, which the processor resizes to; a checkpoint the recipes trained records it in
+``config.json``'s ``training_data`` and that is the default), and the robot state with the privileged
 ``observation.environment_state`` appended when the checkpoint was trained that way, which is read from its
 ``state_dim`` (8 -> robot state only, 8 + 14 -> appended; Meta-World 39). Cameras are rendered only on the
 steps whose observation the policy reads (chunk boundaries), unless a video is recorded.
@@ -37,6 +37,7 @@ import hashlib
 import json
 import math
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -93,6 +94,25 @@ def _make_env(kind: str, suite: str, task, resolution: int, seed: int, fast_rend
     from vla_adapter.envs.metaworld import MetaWorldEnv
 
     return MetaWorldEnv(task, seed=seed, resolution=resolution or None, fast_render=fast_render)
+
+
+def _as_trained(data: dict, kind: str, tasks: list, resolution, fast_render, episodes: range) -> tuple[int, bool]:
+    """The camera resolution and render mode to evaluate with: the training data's (as the checkpoint records
+    them) where not given (64 px, fast render when unrecorded); a one-line warning where a given one differs,
+    and where an episode starts where the training data did (not held out)."""
+    for name, given in (("resolution", resolution), ("fast_render", fast_render)):
+        if given is not None and name in data and given != data[name]:
+            print(f"warning: the checkpoint was trained on data with {name}={data[name]!r}; evaluating with "
+                  f"{given!r}", file=sys.stderr)  # fmt: skip
+    resolution = data.get("resolution", 64) if resolution is None else resolution
+    fast_render = data.get("fast_render", True) if fast_render is None else fast_render
+    for task in tasks:
+        used = set(data.get("train_starts", {}).get(str(task), []))
+        seen = [i for i in episodes if (i % 50 if kind == "metaworld" else i) in used]
+        if seen:
+            print(f"warning: episodes {seen} of task {task} start where the training data did: not held out (pass "
+                  f"--first-episode past {max(used)})", file=sys.stderr)  # fmt: skip
+    return resolution, fast_render
 
 
 # ---------------------------------------------------------------- records
@@ -223,7 +243,7 @@ def evaluate(
     video: bool = False,
     fast_render: bool | None = None,
     progress: bool = True,
-    resolution: int = 64,
+    resolution: int | None = None,
     max_steps: int | None = None,
     device: str = "cpu",
     first_episode: int = 0,
@@ -232,8 +252,9 @@ def evaluate(
     """Runs every (task, num_steps, episode) not yet in ``out_dir/episodes.jsonl``; returns all its records.
 
     ``tasks``: task ids (LIBERO ids, or indices into the Meta-World list; None = all). ``resolution``: the
-    dataset's camera resolution (default 64, the embedded default's). ``fast_render``: as the data were
-    generated (None = True, the embedded default). ``max_steps``: overrides the suite's limit. ``video``:
+    dataset's camera resolution and ``fast_render`` its render mode: None = what the checkpoint records of its
+    training data (64 and fast where it records nothing); a value that differs gets a warning, as do episodes
+    that start where the training data did. ``max_steps``: overrides the suite's limit. ``video``:
     also writes ``out_dir/videos/<task>_s<N>_e<i>.mp4`` (``.gif`` without imageio-ffmpeg) of the first
     camera (every step rendered). ``first_episode``: episodes ``first_episode ..`` (LIBERO init states /
     Meta-World positions), e.g. past the ones a generated training set used, to evaluate on held-out starts.
@@ -253,7 +274,7 @@ def evaluate(
         raise ValueError(f"first_episode must be >= 0, got {first_episode}")
     if max_steps is not None and max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
-    if resolution < 0:
+    if resolution is not None and resolution < 0:
         raise ValueError(f"resolution must be >= 0 (0 = no camera, Meta-World), got {resolution}")
     ckpt = Path(checkpoint_dir)
     if not ckpt.is_dir():
@@ -262,6 +283,8 @@ def evaluate(
     task_list = list(dict.fromkeys(task_list))  # a repeated task is run once
     policy = VLAPolicy.from_pretrained(ckpt, device=device, trust_remote_code=trust_remote_code).eval()
     cfg = policy.config
+    resolution, fast_render = _as_trained(policy.training_data, kind, task_list, resolution, fast_render,
+                                          range(first_episode, first_episode + episodes_per_task))  # fmt: skip
     append = state_layout(kind, cfg.state_dim)
     from vla_adapter.envs import libero, metaworld
 
@@ -272,7 +295,6 @@ def evaluate(
     missing = [k for k in cfg.image_keys if k not in camera_keys]
     if missing:
         raise ValueError(f"checkpoint reads cameras {missing} that {suite} at resolution {resolution} does not have")
-    fast_render = True if fast_render is None else fast_render
 
     out = Path(out_dir)
     digest = checkpoint_digest(ckpt)

@@ -67,6 +67,7 @@ class VLAPolicy(nn.Module):
         """``stats``: normalization statistics (a Normalizer or its JSON dict); None = identity."""
         super().__init__()
         self.config = config
+        self.training_data: dict = {}  # what the recipes record of the training data (see recipes.describe_data)
         if stats is None:
             self.normalizer = Normalizer.identity([config.state_key, config.action_key])
         elif isinstance(stats, Normalizer):
@@ -242,6 +243,7 @@ class VLAPolicy(nn.Module):
             "format_version": FORMAT_VERSION,
             "vla_adapter_version": __version__,
             "policy": self.config.to_dict(),
+            **({"training_data": self.training_data} if self.training_data else {}),
         }
         (d / CONFIG_FILE).write_text(json.dumps(meta, indent=2))
         if self.config.finetune == "lora":
@@ -291,6 +293,7 @@ class VLAPolicy(nn.Module):
             policy.load_state_dict(saved, strict=False)
         else:
             load_model(policy, str(d / WEIGHTS_FILE), strict=True)
+        policy.training_data = dict(meta.get("training_data") or {})
         return policy.to(device)
 
 

@@ -18,6 +18,7 @@ import copy
 import dataclasses
 import difflib
 import json
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -292,6 +293,33 @@ def load_data(cfg: RecipeConfig):
     return chunked, stats, policy_cfg
 
 
+def describe_data(dataset, cfg: RecipeConfig) -> dict:
+    """What a checkpoint records of its training data (``config.json``'s ``training_data``), for the evaluator's
+    defaults and warnings: the dataset, the camera resolution and render mode, whether the privileged object
+    state was appended, and the starts (LIBERO init states / Meta-World positions) each task's episodes used.
+    Unknown items (a published dataset's render mode or starts) are left out."""
+    ds = dataset.ds
+    root = Path(ds.root)
+    out = {"dataset": str(cfg.data.dataset or os.path.relpath(root, PROJECT_ROOT)),
+           "append_object_state": bool(cfg.data.append_object_state)}  # fmt: skip
+    shapes = [ds.features[k].get("shape") for k in dataset.image_keys if k in ds.features]
+    if shapes and shapes[0]:
+        out["resolution"] = int(shapes[0][0])
+    gen = root / "meta" / "generation.json"
+    if gen.is_file():
+        args = json.loads(gen.read_text()).get("args", {})
+        out["suite"] = args.get("suite")
+        if "fast_render" in args:
+            out["fast_render"] = bool(args["fast_render"])
+        starts: dict[str, list[int]] = {}
+        for ep in ds.episodes.values():
+            start = ep.get("init_state_index", ep.get("variation"))
+            if start is not None:
+                starts.setdefault(str(ep["task_id"]), []).append(int(start))
+        out["train_starts"] = {t: sorted(set(v)) for t, v in starts.items()}
+    return out
+
+
 def run(cfg: RecipeConfig) -> Path:
     """config -> data -> policy -> train; returns the last checkpoint folder."""
     import torch
@@ -314,6 +342,7 @@ def run(cfg: RecipeConfig) -> Path:
         start = time.perf_counter()
         dataset, stats, policy_cfg = load_data(cfg)
         policy = VLAPolicy(policy_cfg, stats=stats)
+        policy.training_data = describe_data(dataset, cfg)  # saved in every checkpoint's config.json
         note = " (privileged object state appended to observation.state)" if cfg.data.append_object_state else ""
         print(f"data: {len(dataset)} frames, action {policy_cfg.action_dim}-d, state {policy_cfg.state_dim}-d{note}")
         last = train(policy, dataset, cfg.train, collate)
