@@ -129,10 +129,40 @@ def format_table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def check_device(device: str) -> None:
+    """One line for a device this machine does not have (before any model is built)."""
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except RuntimeError:
+        raise ValueError(f"unknown device {device!r}; use cpu or cuda[:N]") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r} asked for, but this machine has no CUDA GPU (torch sees none)")
+
+
 def main(args) -> int:
-    steps = [int(s) for s in args.steps.split(",") if s.strip()]
-    if not steps or min(steps) < 1:
-        raise ValueError(f"--steps must be positive integers, got {args.steps!r}")
+    """``vla-adapter bench``: bad arguments are one line on stderr (exit 2) before anything is built."""
+    import sys
+
+    try:
+        try:
+            steps = [int(s) for s in args.steps.split(",") if s.strip()]
+        except ValueError:
+            steps = []
+        if not steps or min(steps) < 1:
+            raise ValueError(f"--steps must be comma-separated positive integers, got {args.steps!r}")
+        for name in ("repeats", "batch"):
+            if getattr(args, name) < 1:
+                raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
+        if args.warmup < 0:
+            raise ValueError(f"--warmup must be >= 0, got {args.warmup}")
+        check_device(args.device)
+        if args.out and Path(args.out).is_dir():
+            raise ValueError(f"--out {args.out} is a folder; give a file name, e.g. {Path(args.out) / 'bench.json'}")
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     result = run_bench(steps=steps, repeats=args.repeats, warmup=args.warmup, batch=args.batch, device=args.device)
     print(format_table(result))
     if args.out:

@@ -276,6 +276,9 @@ def evaluate(
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
     if resolution is not None and resolution < 0:
         raise ValueError(f"resolution must be >= 0 (0 = no camera, Meta-World), got {resolution}")
+    from vla_adapter.bench import check_device
+
+    check_device(device)
     ckpt = Path(checkpoint_dir)
     if not ckpt.is_dir():
         raise FileNotFoundError(f"checkpoint directory {str(ckpt)!r} does not exist")

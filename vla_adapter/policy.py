@@ -29,6 +29,7 @@ from collections import deque
 from pathlib import Path
 
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, load_model, save_file, save_model
 from torch import nn
 
@@ -284,17 +285,27 @@ class VLAPolicy(nn.Module):
         stats = Normalizer.load(d / STATS_FILE)
         stats.check_dims(normalized_dims(config), where=str(d / STATS_FILE))  # named here, before the backbone is built
         policy = cls(config, stats=stats)
-        if config.finetune == "lora":  # adapters + head on top of the rebuilt base
-            saved = load_file(str(d / WEIGHTS_FILE))
-            expected = policy._saved_state().keys()
-            if saved.keys() != expected:
-                diff = sorted(set(saved) ^ set(expected))[:3]
-                raise ValueError(f"LoRA checkpoint {str(d)!r} does not match the rebuilt policy (e.g. {diff})")
-            policy.load_state_dict(saved, strict=False)
-        else:
-            load_model(policy, str(d / WEIGHTS_FILE), strict=True)
+        try:
+            _load_weights(policy, d, config)
+        except SafetensorError as e:  # truncated or not a safetensors file
+            raise ValueError(f"{d / WEIGHTS_FILE} cannot be read ({e}); the checkpoint is damaged") from None
+        except RuntimeError as e:  # sizes of another config
+            first = str(e).strip().splitlines()[0]
+            raise ValueError(f"{d / WEIGHTS_FILE} does not fit {d / CONFIG_FILE}: {first}") from None
         policy.training_data = dict(meta.get("training_data") or {})
         return policy.to(device)
+
+
+def _load_weights(policy: VLAPolicy, d: Path, config: PolicyConfig) -> None:
+    if config.finetune == "lora":  # adapters + head on top of the rebuilt base
+        saved = load_file(str(d / WEIGHTS_FILE))
+        expected = policy._saved_state().keys()
+        if saved.keys() != expected:
+            diff = sorted(set(saved) ^ set(expected))[:3]
+            raise ValueError(f"LoRA checkpoint {str(d)!r} does not match the rebuilt policy (e.g. {diff})")
+        policy.load_state_dict(saved, strict=False)
+    else:
+        load_model(policy, str(d / WEIGHTS_FILE), strict=True)
 
 
 def _check_tensor(x, shape: tuple, name: str) -> None:

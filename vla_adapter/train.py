@@ -66,6 +66,11 @@ class TrainConfig:
             )
         if self.tracker not in TRACKERS:
             raise ValueError(f"TrainConfig.tracker must be one of {TRACKERS}, got {self.tracker!r}")
+        if not 0 <= self.min_lr_ratio <= 1 or self.warmup_steps < 0 or self.weight_decay < 0 or self.grad_clip < 0:
+            raise ValueError(
+                "TrainConfig: min_lr_ratio must be in [0, 1] and warmup_steps, weight_decay, grad_clip >= 0, got "
+                f"{self.min_lr_ratio}, {self.warmup_steps}, {self.weight_decay}, {self.grad_clip}"
+            )
         if not 0 <= self.ema_decay < 1:
             raise ValueError(f"TrainConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.feature_cache_dtype not in FEATURE_CACHE_DTYPES:

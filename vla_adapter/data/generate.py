@@ -211,6 +211,10 @@ def generate(
         raise ValueError(f"--episodes-per-task must be >= 1, got {episodes_per_task}")
     if resolution < 0:
         raise ValueError(f"--resolution must be >= 0, got {resolution}")
+    if noise < 0:
+        raise ValueError(f"--noise must be >= 0, got {noise}")
+    if max_attempts is not None and max_attempts < 1:
+        raise ValueError(f"--max-attempts must be >= 1, got {max_attempts}")
     kind, task_list = parse_suite(suite, tasks)  # before any heavy work
     if kind == "libero" and not resolution:
         raise ValueError("LIBERO datasets need cameras: --resolution must be > 0")

@@ -1,0 +1,65 @@
+"""Issue 12 #10: bad arguments and damaged files get one line (exit 2) before any heavy work, and leave nothing
+behind. Real files throughout; no GPU here, so `--device cuda` is refused for real."""
+
+import json
+
+import pytest
+import torch
+
+from tests.train_tiny import make_policy
+from vla_adapter import VLAPolicy
+from vla_adapter.cli import main as cli_main
+from vla_adapter.train import TrainConfig
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--steps", "0"], "--steps must be comma-separated positive integers"),
+        (["--steps", "one"], "--steps must be comma-separated positive integers"),
+        (["--repeats", "0"], "--repeats must be >= 1"),
+        (["--batch", "-2"], "--batch must be >= 1"),
+        (["--warmup", "-1"], "--warmup must be >= 0"),
+        (["--device", "tpu9"], "unknown device 'tpu9'"),
+    ]
+    + ([] if torch.cuda.is_available() else [(["--device", "cuda"], "this machine has no CUDA GPU")]),
+)
+def test_bench_arguments(argv, message, capsys):
+    assert cli_main(["bench", *argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("flag, value", [("--noise", "-0.1"), ("--max-attempts", "-1")])
+def test_generate_refuses_before_writing(flag, value, tmp_path, capsys):
+    out = tmp_path / "d"
+    argv = ["generate", "--suite", "metaworld:reach-v3", "--episodes-per-task", "1", "--out", str(out), flag, value]
+    assert cli_main(argv) == 2
+    assert f"{flag} must be" in capsys.readouterr().err and not out.exists()  # no empty meta/ left behind
+
+
+def test_train_config_refuses_a_negative_learning_rate_schedule():
+    with pytest.raises(ValueError, match="min_lr_ratio must be in"):
+        TrainConfig(min_lr_ratio=-1)
+
+
+def test_damaged_checkpoints_are_one_line(tmp_path, capsys):
+    ckpt = make_policy("pi", action_dim=4, state_dim=39, image_keys=["observation.images.image"]).save_pretrained(
+        tmp_path / "p"
+    )
+    weights = ckpt / "model.safetensors"
+    good = weights.read_bytes()
+    weights.write_bytes(good[: len(good) // 2])  # a copy cut short
+    with pytest.raises(ValueError, match="model.safetensors cannot be read .*damaged"):
+        VLAPolicy.from_pretrained(ckpt)
+    argv = ["eval", "--checkpoint", str(ckpt), "--suite", "metaworld:reach-v3", "--episodes-per-task", "1",
+            "--out", str(tmp_path / "o")]  # fmt: skip
+    assert cli_main(argv) == 2 and "damaged" in capsys.readouterr().err
+    weights.write_bytes(good)
+    meta = json.loads((ckpt / "config.json").read_text())
+    meta["policy"]["horizon"] = meta["policy"]["n_action_steps"] = 3  # sizes of another run
+    (ckpt / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="model.safetensors does not fit .*config.json"):
+        VLAPolicy.from_pretrained(ckpt)
+    if not torch.cuda.is_available():
+        assert cli_main([*argv, "--device", "cuda"]) == 2 and "no CUDA GPU" in capsys.readouterr().err
