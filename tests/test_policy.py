@@ -174,6 +174,29 @@ def test_bad_batches(policy):
         policy.predict_action_chunk(batch)
 
 
+def test_python_api_observations(policy):
+    """Issue 12 #12: numpy observations are taken (as from a simulator); an empty batch, NaN pixels and bad
+    noise get one line."""
+    policy.eval()
+    obs = make_batch(with_action=False)
+    as_numpy = {k: v.numpy() if torch.is_tensor(v) else v for k, v in obs.items()}
+    noise = torch.randn(B, H, A)
+    assert torch.equal(
+        policy.predict_action_chunk(as_numpy, noise=noise), policy.predict_action_chunk(obs, noise=noise)
+    )
+    empty = {k: v[:0] for k, v in obs.items()}
+    with pytest.raises(ValueError, match="the batch is empty"):
+        policy.predict_action_chunk(empty)
+    bad = dict(obs, **{"observation.images.image": obs["observation.images.image"].float()})
+    bad["observation.images.image"][0, 0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="observation.images.image contains NaN or inf pixels"):
+        policy.predict_action_chunk(bad)
+    with pytest.raises(ValueError, match=r"noise must have shape \(2, 4, 7\), got \(2, 4, 6\)"):
+        policy.predict_action_chunk(obs, noise=torch.randn(B, H, A - 1))
+    with pytest.raises(ValueError, match="noise contains NaN"):
+        policy.predict_action_chunk(obs, noise=torch.full((B, H, A), float("nan")))
+
+
 def test_bad_configs_and_checkpoints(policy, tmp_path):
     with pytest.raises(ValueError, match="unknown head 'diffusion'.*known heads: flow_inn, groot, pi"):
         VLAPolicy(PolicyConfig(head="diffusion"))

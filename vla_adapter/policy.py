@@ -45,6 +45,13 @@ FORMAT_VERSION = 1  # bump when a saved checkpoint can no longer be read the sam
 CONFIG_FILE, WEIGHTS_FILE, STATS_FILE = "config.json", "model.safetensors", "normalization.json"
 
 
+def as_tensors(batch: dict) -> dict:
+    """``batch`` with its numpy arrays as tensors (an observation straight from a simulator or a robot)."""
+    import numpy as np
+
+    return {k: torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray) else v for k, v in batch.items()}
+
+
 def snap(chunk: torch.Tensor, action_values: dict) -> torch.Tensor:
     """(..., A) with each dim of ``action_values`` moved to the nearest of its values (a gripper command)."""
     if not action_values:
@@ -158,10 +165,16 @@ class VLAPolicy(nn.Module):
         if isinstance(tasks, str) or not all(isinstance(t, str) for t in tasks):
             raise ValueError(f"batch[{cfg.task_key!r}] must be a list of instruction strings")
         b = len(tasks)
+        if b == 0:
+            raise ValueError("the batch is empty: give at least one observation")
         for key in cfg.image_keys:
             img = batch[key]
+            if not torch.is_tensor(img):
+                raise ValueError(f"{key} must be a tensor or numpy array, got {type(img).__name__}")
             if img.dim() != 4 or img.shape[0] != b or 3 not in (img.shape[1], img.shape[-1]):
                 raise ValueError(f"{key} must be (B={b}, H, W, 3) uint8 or (B, 3, H, W) float, got {tuple(img.shape)}")
+            if img.is_floating_point() and not torch.isfinite(img).all():
+                raise ValueError(f"{key} contains NaN or inf pixels")
         return b
 
     def encode(self, batch: dict) -> BackboneFeatures:
@@ -207,8 +220,12 @@ class VLAPolicy(nn.Module):
     # ---------------------------------------------------------------- inference
     @torch.no_grad()
     def predict_action_chunk(self, obs: dict, num_steps: int | None = None, noise: torch.Tensor | None = None):
-        """(B, H, A) in robot units. The backbone runs once, whatever ``num_steps`` is."""
-        self._check_batch(obs, training=False)
+        """(B, H, A) in robot units. The backbone runs once, whatever ``num_steps`` is. Numpy arrays in ``obs``
+        are taken as tensors."""
+        obs = as_tensors(obs)
+        b = self._check_batch(obs, training=False)
+        if noise is not None:
+            _check_tensor(noise, (b, self.config.horizon, self.config.action_dim), "noise")
         t0 = self._clock()
         features = self.encode(obs)
         t1 = self._clock()
