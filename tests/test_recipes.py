@@ -192,3 +192,20 @@ def test_the_main_recipe_trains_under_bf16_autocast(finetune, datasets, tmp_path
         float(line.split("final loss ")[1].split(";")[0]) for line in out.stdout.splitlines() if "final loss" in line
     ]
     assert len(losses) == 1 and math.isfinite(losses[0])
+
+
+@pytest.mark.slow
+def test_resume_settings_are_checked_before_data_and_model(datasets, tmp_path):
+    """Issue 12 #11: a --resume that cannot continue the run is refused before the data are read or the policy
+    is built (no 'data:' line), in one line."""
+    common = ["--preset", "debug", "--dataset", str(datasets / "libero"), "--output-dir", str(tmp_path / "out"),
+              "train.batch_size=2", "policy.image_size=32", "train.tracker=none"]  # fmt: skip
+    first = run_script([str(RECIPES / "libero_pi.py"), *common, "--max-steps", "1"])
+    assert first.returncode == 0, first.stderr[-2000:]
+    for script, extra, message in [
+        ("libero_groot.py", [], "trained with head='pi' but this run has 'groot'"),
+        ("libero_pi.py", ["train.weight_decay=0.5"], "other optimizer settings (weight_decay 0.01 -> 0.5)"),
+    ]:
+        out = run_script([str(RECIPES / script), *common, "--max-steps", "2", "--resume", *extra])
+        assert out.returncode == 2 and message in out.stderr, out.stderr[-2000:]
+        assert "data:" not in out.stdout and len(out.stderr.strip().splitlines()) == 1

@@ -328,7 +328,7 @@ def run(cfg: RecipeConfig) -> Path:
     from vla_adapter.data.chunking import collate
     from vla_adapter.heads import head_config
     from vla_adapter.policy import VLAPolicy
-    from vla_adapter.train import OutputLock, check_processes, prepare_output_dir, train
+    from vla_adapter.train import OutputLock, check_processes, check_resume_compatible, prepare_output_dir, train
 
     # cpu=True where there is no GPU: otherwise a CPU launch of several processes initializes as one.
     state = PartialState(cpu=not torch.cuda.is_available())
@@ -336,7 +336,9 @@ def run(cfg: RecipeConfig) -> Path:
     pol = cfg.policy  # (dims and feature width are placeholders here: the data and backbone set them later)
     head_config(pol.head, action_dim=pol.action_dim, horizon=pol.horizon, feature_dim=64, state_dim=pol.state_dim,
                 num_taps=len(pol.layers), **pol.head_options)  # fmt: skip
-    prepare_output_dir(cfg.train, is_main=False)  # all before generating or loading anything
+    resume_from = prepare_output_dir(cfg.train, is_main=False)  # all before generating or loading anything
+    if resume_from is not None:  # what the data do not decide can be checked now (sizes are checked in train)
+        check_resume_compatible(resume_from, pol, cfg.train, state.num_processes, names=("horizon", "head"))
     # one training per output folder: a second one is refused here, before any work (the lock is the main process's)
     with OutputLock(cfg.train.output_dir) if state.is_main_process else contextlib.nullcontext():
         start = time.perf_counter()

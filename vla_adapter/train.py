@@ -245,11 +245,15 @@ RESUME_FIXED = ("head_lr", "backbone_lr", "weight_decay", "betas", "warmup_steps
                 "ema_decay")  # fmt: skip
 
 
-def check_resume_compatible(resume_from: Path, policy: VLAPolicy, cfg: TrainConfig, world: int) -> dict:
+def check_resume_compatible(
+    resume_from: Path, pcfg, cfg: TrainConfig, world: int, names=("action_dim", "state_dim", "horizon", "head")
+) -> dict:
+    """One-line TrainingError where ``resume_from`` cannot be continued with these settings (``pcfg``: the
+    PolicyConfig; the recipes call it with ``names`` the data do not set before anything is built)."""
     state = ckpt.read_json(resume_from / "state.json")
     saved = state["policy"]
-    for name in ("action_dim", "state_dim", "horizon", "head"):
-        ours = getattr(policy.config, name)
+    for name in names:
+        ours = getattr(pcfg, name)
         if saved[name] != ours:
             raise TrainingError(f"{resume_from} was trained with {name}={saved[name]!r} but this run has {ours!r}")
     global_batch = cfg.batch_size * cfg.grad_accum * world
@@ -262,7 +266,7 @@ def check_resume_compatible(resume_from: Path, policy: VLAPolicy, cfg: TrainConf
         )
     # The optimizer and scheduler states carry these (a resumed AdamW keeps its groups' learning rates): a changed
     # value would be recorded but not applied. max_steps may change (the cosine schedule then stretches).
-    ours = {**dataclasses.asdict(cfg), "head_lr": policy.config.head_lr, "backbone_lr": policy.config.backbone_lr}
+    ours = {**dataclasses.asdict(cfg), "head_lr": pcfg.head_lr, "backbone_lr": pcfg.backbone_lr}
     theirs = {**state["train"], "head_lr": saved.get("head_lr"), "backbone_lr": saved.get("backbone_lr")}
     changed = [
         f"{k} {theirs[k]!r} -> {ours[k]!r}"
@@ -308,7 +312,7 @@ def train(policy: VLAPolicy, dataset, cfg: TrainConfig, collate_fn, *, accelerat
     root = Path(cfg.output_dir) / "checkpoints"
     set_seed(cfg.seed + rank)
 
-    state = check_resume_compatible(resume_from, policy, cfg, world) if resume_from else None
+    state = check_resume_compatible(resume_from, policy.config, cfg, world) if resume_from else None
     if cfg.ema_decay and accelerator.distributed_type.value in ("FSDP", "DEEPSPEED"):
         raise TrainingError("train.ema_decay is supported with DDP and one process, not with FSDP or DeepSpeed")
     groups = policy.get_optim_params()
