@@ -63,3 +63,24 @@ def test_damaged_checkpoints_are_one_line(tmp_path, capsys):
         VLAPolicy.from_pretrained(ckpt)
     if not torch.cuda.is_available():
         assert cli_main([*argv, "--device", "cuda"]) == 2 and "no CUDA GPU" in capsys.readouterr().err
+
+
+def test_damaged_json_names_its_file(tmp_path, capsys):
+    ckpt = make_policy("pi", action_dim=4, state_dim=39, image_keys=["observation.images.image"]).save_pretrained(
+        tmp_path / "p"
+    )
+    argv = ["eval", "--checkpoint", str(ckpt), "--suite", "metaworld:reach-v3", "--episodes-per-task", "1",
+            "--out", str(tmp_path / "o")]  # fmt: skip
+    for name in ("config.json", "normalization.json"):
+        good = (ckpt / name).read_text()
+        (ckpt / name).write_text(good[:-5])  # cut short
+        assert cli_main(argv) == 2
+        err = capsys.readouterr().err
+        assert f"{ckpt / name} is not valid JSON" in err and len(err.strip().splitlines()) == 1
+        (ckpt / name).write_text(good)
+    from vla_adapter.data.lerobot import LeRobotDataset
+
+    (tmp_path / "ds" / "meta").mkdir(parents=True)
+    (tmp_path / "ds" / "meta" / "info.json").write_text("{oops")
+    with pytest.raises(ValueError, match=r"info.json is not valid JSON"):
+        LeRobotDataset(tmp_path / "ds")

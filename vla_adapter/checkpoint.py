@@ -24,6 +24,8 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
+from vla_adapter import files
+
 PREFIX, TMP_PREFIX = "step-", ".tmp-step-"
 
 
@@ -107,7 +109,7 @@ def write_json(path: Path, obj) -> None:
 
 
 def read_json(path: Path):
-    return json.loads(path.read_text())
+    return files.read_json(path)
 
 
 def save_optimizer(optimizer, directory: Path) -> None:

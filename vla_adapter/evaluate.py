@@ -43,6 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vla_adapter import files
 from vla_adapter.envs import parse_suite
 
 EPISODES_FILE = "episodes.jsonl"
@@ -146,7 +147,7 @@ def check_settings(out: Path, settings: dict) -> None:
     else records the settings (first use of the folder)."""
     path = out / SETTINGS_FILE
     if path.is_file():
-        old = json.loads(path.read_text())
+        old = files.read_json(path)
         diff = [f"{k} {old.get(k)!r} here, {v!r} now" for k, v in settings.items() if old.get(k) != v]
         if diff:
             raise ValueError(

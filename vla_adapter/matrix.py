@@ -33,6 +33,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from vla_adapter import files
 from vla_adapter.recipes import METAWORLD_TASKS
 
 HEADS = ("pi", "groot", "flow_inn")
@@ -116,7 +117,7 @@ def run_settings(cfg) -> dict:
 def check_run_folder(cfg) -> None:
     """One-line refusal when a run folder holds a run of other settings (before any heavy work)."""
     path = Path(cfg.train.output_dir) / SETTINGS_FILE
-    if path.is_file() and json.loads(path.read_text()) != run_settings(cfg):
+    if path.is_file() and files.read_json(path) != run_settings(cfg):
         raise ValueError(
             f"{cfg.train.output_dir} holds a run trained with other settings (see {path}); delete it, or pass "
             "another --runs folder"

@@ -33,7 +33,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, load_model, save_file, save_model
 from torch import nn
 
-from vla_adapter import __version__
+from vla_adapter import __version__, files
 from vla_adapter.backbones import VLMBackbone, build_backbone
 from vla_adapter.backbones.lora import apply_lora
 from vla_adapter.config import PolicyConfig
@@ -283,7 +283,7 @@ class VLAPolicy(nn.Module):
         missing = [f for f in (CONFIG_FILE, WEIGHTS_FILE, STATS_FILE) if not (d / f).is_file()]
         if missing:
             raise FileNotFoundError(f"checkpoint {str(d)!r} is missing {missing}")
-        meta = json.loads((d / CONFIG_FILE).read_text())
+        meta = files.read_json(d / CONFIG_FILE)
         version = meta.get("format_version")
         if version != FORMAT_VERSION:
             raise ValueError(

@@ -24,6 +24,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from vla_adapter import files
 from vla_adapter.config import PolicyConfig, coerce
 from vla_adapter.train import TrainConfig, TrainingError
 
@@ -307,7 +308,7 @@ def describe_data(dataset, cfg: RecipeConfig) -> dict:
         out["resolution"] = int(shapes[0][0])
     gen = root / "meta" / "generation.json"
     if gen.is_file():
-        args = json.loads(gen.read_text()).get("args", {})
+        args = files.read_json(gen).get("args", {})
         out["suite"] = args.get("suite")
         if "fast_render" in args:
             out["fast_render"] = bool(args["fast_render"])

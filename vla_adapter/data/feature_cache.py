@@ -36,6 +36,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from vla_adapter import files
 from vla_adapter.data.chunking import ChunkedDataset
 
 CACHE_VERSION = 1  # bump when what a cache holds, or how it is keyed, changes
@@ -148,7 +149,7 @@ class FeatureCache:
 
     def __init__(self, path: Path, computed: bool):
         self.path, self.computed = Path(path), computed  # computed: built by this call (else reused)
-        self.manifest = json.loads((self.path / MANIFEST).read_text())
+        self.manifest = files.read_json(self.path / MANIFEST)
         self.hidden = np.load(self.path / HIDDEN_FILE, mmap_mode="r")
         self.mask = np.load(self.path / MASK_FILE, mmap_mode="r")
 
@@ -162,7 +163,7 @@ class FeatureCache:
 
 def _is_valid(path: Path, key: dict) -> bool:
     try:
-        manifest = json.loads((path / MANIFEST).read_text())
+        manifest = files.read_json(path / MANIFEST)
         if manifest.get("key") != key:
             return False
         n, shape = key["dataset"]["frames"], manifest["shape"]

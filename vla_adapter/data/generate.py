@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vla_adapter import files
 from vla_adapter.data.writer import LeRobotWriter, atomic_write_text
 from vla_adapter.envs import parse_suite as envs_parse_suite
 
@@ -228,7 +229,7 @@ def generate(
     else:
         fps, features, robot = 80, _metaworld_features(resolution), "sawyer"  # Meta-World dt = 0.0125 s
     gen_path = out / GENERATION_FILE
-    gen = json.loads(gen_path.read_text()) if gen_path.is_file() else {}
+    gen = files.read_json(gen_path) if gen_path.is_file() else {}
     args = {"suite": suite, "resolution": resolution, "seed": seed, "noise": noise}
     if kind == "metaworld" and noise:  # older noisy Meta-World datasets recorded the noisy action: refused
         args["noise_recorded"] = "expert"

@@ -20,12 +20,13 @@ from __future__ import annotations
 
 import functools
 import io
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from vla_adapter import files
 
 STATE, ACTION, TASK, IMAGE_PREFIX = "observation.state", "action", "task", "observation.images."
 V21_DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
@@ -71,11 +72,11 @@ class FeatureMap:
 def _read_json(path: Path):
     if not path.is_file():
         raise FileNotFoundError(f"{path} is missing: is this a LeRobot dataset folder?")
-    return json.loads(path.read_text())
+    return files.read_json(path)
 
 
 def _read_jsonl(path: Path) -> list[dict]:
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
+    return files.read_jsonl(path)
 
 
 def numeric_column(table, key: str) -> np.ndarray:

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import torch
 
+from vla_adapter import files
+
 NORM_MODES = ("mean_std", "min_max", "quantile", "identity")
 _NEEDS = {"mean_std": ("mean", "std"), "min_max": ("min", "max"), "quantile": ("q01", "q99"), "identity": ()}
 EPS = 1e-6
@@ -99,4 +101,4 @@ class Normalizer:
 
     @classmethod
     def load(cls, path: str | Path) -> Normalizer:
-        return cls.from_dict(json.loads(Path(path).read_text()))
+        return cls.from_dict(files.read_json(path))

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vla_adapter import files
+
 STATS_FILE = "meta/normalization_stats.json"
 
 
@@ -126,4 +128,4 @@ def load_stats(root: str | Path) -> dict:
     path = Path(root) / STATS_FILE if Path(root).is_dir() else Path(root)
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: compute it with vla_adapter.data.stats.compute_stats")
-    return json.loads(path.read_text())
+    return files.read_json(path)

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vla_adapter import files
 from vla_adapter.data.lerobot import V21_DATA_PATH, V21_VIDEO_PATH, encode_video
 
 CHUNKS_SIZE = 1000
@@ -69,7 +70,7 @@ class LeRobotWriter:
         feats.update(INDEX_FEATURES)
         info_path = self.meta / "info.json"
         if info_path.is_file():  # resume: the dataset on disk must be the one asked for
-            self.info = json.loads(info_path.read_text())
+            self.info = files.read_json(info_path)
             if self.info["features"] != feats or self.info["fps"] != fps:
                 raise ValueError(
                     f"{self.root} holds a dataset with other features or fps ({self.info['fps']}); "
@@ -89,7 +90,7 @@ class LeRobotWriter:
 
     def _read_jsonl(self, name: str) -> list[dict]:
         path = self.meta / name
-        return [json.loads(x) for x in path.read_text().splitlines() if x.strip()] if path.is_file() else []
+        return files.read_jsonl(path)
 
     def _drop_unlisted(self) -> None:
         """Files of an episode whose meta line was never written (an interrupted run)."""
