@@ -84,3 +84,22 @@ def test_damaged_json_names_its_file(tmp_path, capsys):
     (tmp_path / "ds" / "meta" / "info.json").write_text("{oops")
     with pytest.raises(ValueError, match=r"info.json is not valid JSON"):
         LeRobotDataset(tmp_path / "ds")
+
+
+def test_a_file_given_as_output_folder_is_refused_at_once(tmp_path, capsys):
+    """(A read-only folder takes the same path; as root here, it cannot be made read-only to test.)"""
+    from vla_adapter.train import TrainingError, prepare_output_dir
+
+    taken = tmp_path / "notes.txt"
+    taken.write_text("mine")
+    ckpt = make_policy("pi", action_dim=4, state_dim=39, image_keys=["observation.images.image"]).save_pretrained(
+        tmp_path / "p"
+    )
+    argv = ["eval", "--checkpoint", str(ckpt), "--suite", "metaworld:reach-v3", "--episodes-per-task", "1"]
+    assert cli_main([*argv, "--out", str(taken)]) == 2
+    assert f"--out {taken} is a file; give a folder" in capsys.readouterr().err
+    with pytest.raises(TrainingError, match="--output-dir .* is a file"):
+        prepare_output_dir(TrainConfig(output_dir=str(taken)), is_main=True)
+    gen = ["generate", "--suite", "metaworld:reach-v3", "--episodes-per-task", "1", "--out", str(taken)]
+    assert cli_main(gen) == 2 and "is a file" in capsys.readouterr().err
+    assert taken.read_text() == "mine"

@@ -285,6 +285,7 @@ def evaluate(
         raise FileNotFoundError(f"checkpoint directory {str(ckpt)!r} does not exist")
     kind, task_list = parse_eval_suite(suite, tasks)
     task_list = list(dict.fromkeys(task_list))  # a repeated task is run once
+    files.check_writable_folder(out_dir, "--out")  # before the policy loads
     policy = VLAPolicy.from_pretrained(ckpt, device=device, trust_remote_code=trust_remote_code).eval()
     cfg = policy.config
     resolution, fast_render = _as_trained(policy.training_data, kind, task_list, resolution, fast_render,

@@ -29,3 +29,20 @@ def read_jsonl(path: str | Path) -> list:
             except json.JSONDecodeError as e:
                 raise ValueError(f"{path} line {i} is not valid JSON ({e.msg})") from None
     return out
+
+
+def check_writable_folder(path: str | Path, flag: str) -> Path:
+    """``path`` as a folder this process can write (created if missing), or a one-line ValueError naming
+    ``flag``: called before heavy work, so a read-only or file-valued output fails at once, not at the
+    first save."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{flag} {path} is a file; give a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise ValueError(f"{flag} {path} is not writable ({e.strerror or e})") from None
+    return path

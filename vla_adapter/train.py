@@ -23,6 +23,7 @@ import torch
 from tqdm.auto import tqdm
 
 from vla_adapter import checkpoint as ckpt
+from vla_adapter import files
 from vla_adapter.data import feature_cache
 from vla_adapter.policy import VLAPolicy
 
@@ -165,6 +166,10 @@ def prepare_output_dir(cfg: TrainConfig, is_main: bool) -> Path | None:
     checkpoint of the new run deletes them; a new run that fails or is killed before that gives them back at the
     next start, so a failed overwrite loses nothing."""
     out = Path(cfg.output_dir)
+    try:
+        files.check_writable_folder(out, "--output-dir")
+    except ValueError as e:
+        raise TrainingError(str(e)) from None
     root, aside = out / "checkpoints", out / REPLACED
     if is_main and not ckpt.checkpoint_dirs(root) and ckpt.checkpoint_dirs(aside / "checkpoints"):
         for name in ("checkpoints", "logs"):

@@ -220,7 +220,7 @@ def generate(
     if kind == "libero" and not resolution:
         raise ValueError("LIBERO datasets need cameras: --resolution must be > 0")
     max_attempts = max_attempts or 3 * episodes_per_task + 5
-    out = Path(out)
+    out = files.check_writable_folder(out, "--out")
     if kind == "libero":
         from vla_adapter.envs.libero import CONTROL_HZ, check_cameras
 
