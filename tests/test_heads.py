@@ -224,6 +224,64 @@ def test_flow_inn_latent_term_is_over_unpadded_chunks():
     assert h.compute_loss(f, actions, state, all_padded, noise=noise, time=t)["latent_loss"] == 0
 
 
+def test_flow_inn_loss_is_the_papers_formula():
+    """Known answer (issue 11): the loss composed here from the head's own parts, step by step as the paper writes
+    it, equals compute_loss term by term. Fails if the latent term is dropped, the reconstruction is taken on x̂
+    instead of x_pre, or the (1 - t) factor of x̂ = x_t + (1 - t) v is lost."""
+    h = head("flow_inn", alpha=0.7)
+    with torch.no_grad():
+        for net in h.inn.nets:  # a non-trivial adapter (identity at init)
+            net[-1].weight.normal_(std=0.3)
+    f, x1, state = features(), torch.randn(B, H, A), torch.randn(B, S)
+    x0, t = torch.randn(B, H, A), torch.rand(B)
+    got = h.compute_loss(f, x1, state, noise=x0, time=t)
+    with torch.no_grad():
+        ctx = h.encode(f, state)
+        tt = t.view(B, 1, 1)
+        x_t = (1 - tt) * x0 + tt * x1  # noise at t = 0, data at t = 1
+        v = h.net(x_t, t, ctx)
+        flow = ((v - (x1 - x0)) ** 2).mean()
+        x_hat = x_t + (1 - tt) * v
+        cond = ctx["adapter_cond"]
+        y = h.inn(x_hat.reshape(B, -1), cond)
+        y_tilde = y / y.norm(dim=-1, keepdim=True)  # r = 1
+        x_pre = h.inn.inverse(y_tilde, cond).view(B, H, A)
+        recon = ((x_pre - x1) ** 2).mean()
+        latent = ((y_tilde - h.inn(x1.reshape(B, -1), cond)) ** 2).mean()
+    for name, want in [("flow_loss", flow), ("recon_loss", recon), ("latent_loss", latent)]:
+        assert torch.allclose(got[name], want, rtol=1e-5, atol=1e-7), name
+    assert torch.allclose(got["loss"], recon + latent + 0.7 * flow, rtol=1e-5)
+    assert latent > 1e-3 and (x_pre - x_hat).abs().max() > 1e-3  # the adapter and its terms matter here
+
+
+def test_pi_state_token_does_not_see_the_actions_and_masked_tokens_are_unread():
+    """Issue 11: pi's block-causal suffix (the state token never attends to the action tokens) and every head's
+    backbone padding mask (a masked token's value cannot change the output)."""
+    h = head("pi")
+    net = h.net
+    f, state = features(), torch.randn(B, S)
+    with torch.no_grad():
+        ctx = net.encode(f, state)
+        seen = {}
+        hook = net.layers[-1].register_forward_hook(lambda m, i, o: seen.__setitem__("tokens", o))
+        x, t = torch.randn(B, H, A), torch.rand(B)
+        net(x, t, ctx)
+        first = seen["tokens"][:, 0].clone()  # the state token after the last layer
+        net(x + torch.randn(B, H, A), t, ctx)
+        hook.remove()
+    assert torch.allclose(first, seen["tokens"][:, 0], atol=1e-6)  # actions changed, state token did not
+    for name in ("pi", "groot", "flow_inn"):
+        hh = head(name).eval()
+        f = features()
+        noise = torch.randn(B, H, A)
+        other = BackboneFeatures(f.hidden.clone(), f.mask)
+        other.hidden[0, :, -2:] = 100.0  # sample 0's masked tokens (features() masks its last two)
+        with torch.no_grad():
+            a = hh.sample_actions(f, state, noise=noise)
+            b = hh.sample_actions(other, state, noise=noise)
+        assert torch.allclose(a, b, atol=1e-5), name
+
+
 @pytest.mark.parametrize(
     "name,options",
     [
