@@ -55,6 +55,17 @@ def test_missing_image_names_episode_and_frame(ds_root):
     one_line(e)
 
 
+def test_corrupt_image_names_episode_and_frame(ds_root):
+    """Issue 12 #10: an image whose bytes are not an image, deep inside the data, is one line when it is met."""
+    good = pq.read_table(ds_root / EP1).column("observation.images.image").to_pylist()[1]
+    poke(ds_root, "observation.images.image", 1, {**good, "bytes": b"not a png"})
+    ds = LeRobotDataset(ds_root)
+    row = next(i for i in range(len(ds)) if ds._where(i) == "episode 1 frame 1")
+    with pytest.raises(ValueError, match="observation.images.image of episode 1 frame 1 is not a readable image") as e:
+        ds[row]
+    one_line(e)
+
+
 def test_missing_video_file(tmp_path):
     root = write_v21(tmp_path / "ds", video=True)
     (root / "videos/chunk-000/observation.images.image/episode_000001.mp4").unlink()

@@ -318,7 +318,10 @@ class LeRobotDataset:
             if abs(times[i] - t) > 0.5 / self.fps:
                 raise ValueError(f"{path}: no video frame at t={t:.3f}s for {self._where(row)}")
             return frames[i]
-        return _decode_image(self.hf.data.column(key)[row].as_py())
+        try:
+            return _decode_image(self.hf.data.column(key)[row].as_py())
+        except (OSError, ValueError, TypeError) as e:  # PIL's UnidentifiedImageError is an OSError
+            raise ValueError(f"{self.root}: {key} of {self._where(row)} is not a readable image ({e})") from None
 
     def task(self, row: int) -> str:
         if self.task_index is not None:
