@@ -16,6 +16,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 import train_tiny  # noqa: E402
 
 from vla_adapter import VLAPolicy  # noqa: E402
+from vla_adapter import checkpoint as ckpt  # noqa: E402
 from vla_adapter.train import TrainingError  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -187,3 +188,21 @@ def test_one_training_per_output_folder(tmp_path):
     with OutputLock(tmp_path):
         assert (tmp_path / ".lock").read_text() == str(os.getpid())
     assert not (tmp_path / ".lock").exists()
+
+
+def test_resume_passes_over_a_damaged_checkpoint(tmp_path, capsys):
+    """Issue 12 #10: --resume with the newest checkpoint's weights cut short resumes the one before, with a
+    warning; with every checkpoint damaged it is one line."""
+    train_tiny.run(str(tmp_path), {"max_steps": 2, "save_every": 1, "keep_last": 2}, finetune="frozen")
+    root = tmp_path / "checkpoints"
+    weights = root / "step-000002" / "policy" / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:-100])
+    capsys.readouterr()
+    last = train_tiny.run(str(tmp_path), {"max_steps": 3, "save_every": 1, "resume": True}, finetune="frozen")
+    out = capsys.readouterr().out
+    assert "warning: --resume skipped damaged step-000002 (policy/model.safetensors" in out
+    assert "resuming step-000001" in out and last.name == "step-000003"
+    for step in ckpt.checkpoint_dirs(root):
+        (step / "optimizer.json").write_text("{")
+    with pytest.raises(TrainingError, match="every checkpoint in .* is damaged"):
+        train_tiny.run(str(tmp_path), {"max_steps": 4, "resume": True}, finetune="frozen")

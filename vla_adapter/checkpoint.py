@@ -37,6 +37,26 @@ def checkpoint_dirs(root: Path) -> list[Path]:
     return sorted(found, key=lambda p: int(p.name[len(PREFIX) :]))
 
 
+def damage(step_dir: Path) -> str | None:
+    """Why a complete-looking checkpoint cannot be resumed (a file cut short or overwritten after it was
+    written), or None: every safetensors file opens with all its tensors' bytes present, every JSON parses."""
+    from safetensors import SafetensorError, safe_open
+
+    for path in sorted(step_dir.rglob("*")):
+        try:
+            if path.suffix == ".safetensors":
+                with safe_open(str(path), framework="pt") as f:
+                    for key in f.keys():
+                        f.get_slice(key)  # the header and the data sizes agree
+            elif path.suffix == ".json":
+                files.read_json(path)
+        except (SafetensorError, ValueError, OSError) as e:
+            return f"{path.relative_to(step_dir)}: {str(e).splitlines()[0] if str(e) else type(e).__name__}"
+    if not (step_dir / "policy" / "model.safetensors").is_file():
+        return "policy/model.safetensors is missing"
+    return None
+
+
 def latest_checkpoint(root: Path) -> Path | None:
     dirs = checkpoint_dirs(root)
     return dirs[-1] if dirs else None

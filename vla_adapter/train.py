@@ -182,7 +182,15 @@ def prepare_output_dir(cfg: TrainConfig, is_main: bool) -> Path | None:
     if cfg.resume:
         if not existing:
             raise TrainingError(f"--resume: no checkpoint in {root}; run without --resume to start")
-        return root / existing[-1].name
+        skipped = []
+        for found in reversed(existing):  # the newest intact one (a damaged file is passed over, with a warning)
+            why = ckpt.damage(root / found.name)
+            if why is None:
+                if skipped and is_main:
+                    print(f"warning: --resume skipped damaged {'; '.join(skipped)}; resuming {found.name}")
+                return root / found.name
+            skipped.append(f"{found.name} ({why})")
+        raise TrainingError(f"--resume: every checkpoint in {root} is damaged: {'; '.join(skipped)}")
     if existing and not cfg.overwrite:
         raise TrainingError(
             f"{cfg.output_dir} holds another run's checkpoints ({existing[-1].name}); pass --resume to continue it "
