@@ -135,3 +135,13 @@ def test_cli_reports_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: unknown suite 'nope'") and "\n" not in err
     assert main(["generate", "--suite", "libero_object", "--episodes-per-task", "1", "--out", "o", "--tasks", "a"]) == 2
+
+
+def test_parquet_file_of_another_schema(ds_root):
+    """Issue 12 #10: one episode file of another dataset (a column more) is one line naming it, before loading."""
+    path = ds_root / EP1
+    table = pq.read_table(path)
+    pq.write_table(table.append_column("extra", pa.array([0.0] * len(table))), path)
+    with pytest.raises(ValueError, match=r"episode_000001.parquet has another schema .*extra columns \['extra'\]") as e:
+        LeRobotDataset(ds_root)
+    one_line(e)

@@ -132,6 +132,30 @@ def _decode_image(value) -> np.ndarray:
     return np.array(Image.open(io.BytesIO(data)).convert("RGB"))  # (H, W, 3) uint8, writable
 
 
+def check_schemas(paths: list[str]) -> None:
+    """One line naming the first parquet file whose columns or types differ from the first file's (a file of
+    another dataset dropped in): read from the footers only, before anything is loaded."""
+    import pyarrow.parquet as pq
+
+    def columns(path: str) -> dict:
+        try:
+            schema = pq.read_schema(path)
+        except Exception as e:  # noqa: BLE001 - pyarrow raises several types for a file that is not parquet
+            raise ValueError(f"{path} is not a readable parquet file ({e})") from None
+        return {f.name: str(f.type) for f in schema}
+
+    first = columns(paths[0])
+    for path in paths[1:]:
+        cols = columns(path)
+        if cols != first:
+            extra, lost = sorted(set(cols) - set(first)), sorted(set(first) - set(cols))
+            typed = sorted(k for k in set(cols) & set(first) if cols[k] != first[k])
+            raise ValueError(
+                f"{path} has another schema than {paths[0]} (extra columns {extra}, missing {lost}, other types "
+                f"{typed}): is it from another dataset?"
+            )
+
+
 def arrow_cache_dir() -> str | None:
     """Where ``datasets`` keeps its memory-mapped arrow copies: the user's HF_DATASETS_CACHE / HF_HOME when set,
     else the project's cache folder (never the home folder unasked)."""
@@ -208,6 +232,7 @@ class LeRobotDataset:
         import datasets
 
         files = [str(f) for f in self._data_files()]
+        check_schemas(files)
         quiet = not datasets.utils.are_progress_bars_disabled()
         if quiet:
             datasets.disable_progress_bars()
