@@ -193,3 +193,18 @@ def test_model_without_hidden_states_and_remote_code_errors(tiny, tmp_path):
     )
     with pytest.raises(ValueError, match="ships its own model code; read it, then pass trust_remote_code=True"):
         VLMBackbone.from_pretrained(str(tmp_path))
+
+
+def test_runaway_instructions_are_cut(backbone):
+    """Issue 12 #12: an instruction past MAX_INSTRUCTION_TOKENS is cut to them (same tokens, same features as the
+    cut text); a normal one is untouched."""
+    from vla_adapter.backbones.vlm import MAX_INSTRUCTION_TOKENS
+
+    assert backbone.capped(LONG) == LONG
+    runaway = " ".join(["pick up the bowl"] * 400)
+    cut = backbone.capped(runaway)
+    tok = backbone.processor.tokenizer
+    assert len(tok(cut, add_special_tokens=False)["input_ids"]) == MAX_INSTRUCTION_TOKENS
+    images = camera_batch()[:1]
+    a, b = backbone.prepare(images, [runaway]), backbone.prepare(images, [cut])
+    assert torch.equal(a["input_ids"], b["input_ids"])

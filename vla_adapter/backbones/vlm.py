@@ -35,6 +35,9 @@ LOCAL_FOLDER_HINT = (
 )
 
 
+MAX_INSTRUCTION_TOKENS = 128  # longer instructions are cut (LIBERO's are under 20 tokens)
+
+
 def check_taps(layers: Sequence[int], num_layers: int) -> tuple[int, ...]:
     """Validate tap indices into the ``num_layers + 1`` hidden states (0 = embeddings, -1 = last layer)."""
     taps = tuple(layers)
@@ -142,6 +145,15 @@ class VLMBackbone(nn.Module):
             texts.append(self.processor.apply_chat_template(messages, tokenize=False, add_generation_prompt=True))
         return texts
 
+    def capped(self, instruction: str) -> str:
+        """The instruction cut to its first ``MAX_INSTRUCTION_TOKENS`` tokens (a runaway prompt would otherwise
+        cost memory and time in every layer); shorter ones are returned unchanged."""
+        tokenizer = getattr(self.processor, "tokenizer", self.processor)
+        ids = tokenizer(instruction, add_special_tokens=False)["input_ids"]
+        if len(ids) <= MAX_INSTRUCTION_TOKENS:
+            return instruction
+        return tokenizer.decode(ids[:MAX_INSTRUCTION_TOKENS])
+
     def prepare(self, images: Sequence[Sequence], instructions: Sequence[str]) -> dict[str, torch.Tensor]:
         """Run the processor on a batch (CPU tensors, padded on the right).
 
@@ -161,7 +173,7 @@ class VLMBackbone(nn.Module):
         if bad:
             raise ValueError(f"instructions must be strings, got {bad}")
         nested = [[to_uint8_hwc(im) for im in cams] for cams in images]
-        texts = self.prompts([len(cams) for cams in nested], list(instructions))
+        texts = self.prompts([len(cams) for cams in nested], [self.capped(t) for t in instructions])
         # Right padding: in a causal decoder the real tokens then never see a pad, so their features do not
         # depend on what else is in the batch.
         inputs = self.processor(
