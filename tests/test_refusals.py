@@ -103,3 +103,18 @@ def test_a_file_given_as_output_folder_is_refused_at_once(tmp_path, capsys):
     gen = ["generate", "--suite", "metaworld:reach-v3", "--episodes-per-task", "1", "--out", str(taken)]
     assert cli_main(gen) == 2 and "is a file" in capsys.readouterr().err
     assert taken.read_text() == "mine"
+
+
+def test_an_uncached_hub_backbone_is_one_line(tmp_path, capsys):
+    """(Offline, as the tests run: HF_HUB_OFFLINE=1; the hub itself cannot be reached from here.)"""
+    ckpt = make_policy("pi", action_dim=4, state_dim=39, image_keys=["observation.images.image"]).save_pretrained(
+        tmp_path / "p"
+    )
+    meta = json.loads((ckpt / "config.json").read_text())
+    meta["policy"]["backbone"] = "no-such-org/no-such-vlm"
+    (ckpt / "config.json").write_text(json.dumps(meta))
+    argv = ["eval", "--checkpoint", str(ckpt), "--suite", "metaworld:reach-v3", "--episodes-per-task", "1",
+            "--out", str(tmp_path / "o")]  # fmt: skip
+    assert cli_main(argv) == 2
+    err = capsys.readouterr().err
+    assert "cannot reach hub id 'no-such-org/no-such-vlm' offline" in err and len(err.strip().splitlines()) == 1

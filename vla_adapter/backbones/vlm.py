@@ -35,6 +35,11 @@ LOCAL_FOLDER_HINT = (
 )
 
 
+class HubUnreachable(OSError, ValueError):
+    """A hub id neither cached nor downloadable: an OSError, and a ValueError so every command's one-line
+    handler reports it (no traceback)."""
+
+
 MAX_INSTRUCTION_TOKENS = 128  # longer instructions are cut (LIBERO's are under 20 tokens)
 
 
@@ -295,13 +300,15 @@ class VLMBackbone(nn.Module):
                 model, proc = load(local_only=True)
             except OSError as cached_error:
                 if local_files_only or os.environ.get("HF_HUB_OFFLINE", "0") not in ("", "0", "false", "False"):
-                    raise OSError(
+                    raise HubUnreachable(
                         f"cannot reach hub id {name_or_path!r} offline (not in the local cache); {LOCAL_FOLDER_HINT}"
                     ) from cached_error
                 try:
                     model, proc = load(local_only=False)
                 except OSError as error:
-                    raise OSError(f"cannot reach hub id {name_or_path!r} offline; {LOCAL_FOLDER_HINT}") from error
+                    raise HubUnreachable(
+                        f"cannot reach hub id {name_or_path!r} offline; {LOCAL_FOLDER_HINT}"
+                    ) from error
         if getattr(proc, "image_processor", None) is None:
             raise ValueError(
                 f"AutoProcessor loaded a {type(proc).__name__} with no image processor from {name_or_path!r} "
