@@ -138,9 +138,11 @@ def test_bad_input_fails_in_one_line_before_training(datasets, tmp_path):
             "--max-steps",
             "2",
             "--resume",
+            "train.ema_decay=0.999",  # the Meta-World run's EMA and warmup: else those are refused first
+            "train.warmup_steps=100",
         ]
     )
-    assert mixed.returncode == 2 and "was trained with action_dim=4 but this run has 7" in mixed.stderr
+    assert mixed.returncode == 2 and "was trained with action_dim=4 but this run has 7" in mixed.stderr, mixed.stderr
     too_many = os.cpu_count() + 1
     launch = run_script(
         [str(RECIPES / "libero_pi.py"), "--preset", "debug", "--output-dir", str(tmp_path / "many")],
