@@ -1,7 +1,7 @@
 """``make eval``: the heads compared by inference step count, from a clean checkout, on this machine's CPUs.
 
-    vla-adapter eval-matrix --preset full     # make eval: Meta-World + LIBERO libero_object, ~41 min on 2 cores
-    vla-adapter eval-matrix --preset quick    # make eval-quick: a small Meta-World matrix, ~7 min
+    vla-adapter eval-matrix --preset full     # make eval: Meta-World + libero_object, ~60 min on 2 cores (data cached)
+    vla-adapter eval-matrix --preset quick    # make eval-quick: a small Meta-World matrix (not re-timed at 1000 steps)
 
 For each suite of the preset: generate (or reuse) the scripted demonstrations, train (or reuse, or resume)
 one checkpoint per head with the suite's recipe preset, evaluate each checkpoint at every step count on
