@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 
@@ -40,9 +41,9 @@ def check_writable_folder(path: str | Path, flag: str) -> Path:
         raise ValueError(f"{flag} {path} is a file; give a folder")
     try:
         path.mkdir(parents=True, exist_ok=True)
-        probe = path / ".write-test"
+        probe = path / f".write-test-{os.getpid()}"  # per process: several may check one folder at once
         probe.write_text("")
-        probe.unlink()
+        probe.unlink(missing_ok=True)
     except OSError as e:
         raise ValueError(f"{flag} {path} is not writable ({e.strerror or e})") from None
     return path
