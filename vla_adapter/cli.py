@@ -1,5 +1,5 @@
-"""The ``vla-adapter`` command. Subcommands: ``heads``, ``generate`` (scripted demos), ``eval``, ``bench``,
-``version``."""
+"""The ``vla-adapter`` command. Subcommands: ``heads``, ``generate`` (scripted demos), ``eval``, ``serve``,
+``bench``, ``version``."""
 
 from __future__ import annotations
 
@@ -74,21 +74,24 @@ def _eval(args) -> int:
 
     try:
         tasks, steps = _int_list(args.tasks, "--tasks"), _int_list(args.steps, "--steps")
-        if not Path(args.checkpoint).is_dir():
+        if (args.checkpoint is None) == (args.policy_server is None):
+            raise ValueError("give one of --checkpoint and --policy-server")
+        if args.checkpoint is not None and not Path(args.checkpoint).is_dir():
             raise FileNotFoundError(f"checkpoint directory {args.checkpoint!r} does not exist")
         from vla_adapter.evaluate import evaluate, parse_eval_suite, summarize, write_tables
         from vla_adapter.learning_curve import run_checkpoints
 
         parse_eval_suite(args.suite, tasks)  # unknown suite / task: before the policy loads
-        if not (Path(args.checkpoint) / "config.json").is_file() and run_checkpoints(args.checkpoint):
+        served = args.policy_server is not None
+        if not served and not (Path(args.checkpoint) / "config.json").is_file() and run_checkpoints(args.checkpoint):
             return _eval_run(args, tasks, steps)
         evaluate(
             args.checkpoint, args.suite, tasks, args.episodes_per_task, steps=steps or [], out_dir=args.out,
             seed=args.seed, video=args.video, fast_render=_render(args), resolution=args.resolution,
             max_steps=args.max_steps, device=args.device, first_episode=args.first_episode,
-            trust_remote_code=args.trust_remote_code,
+            trust_remote_code=args.trust_remote_code, policy_server=args.policy_server,
         )  # fmt: skip
-    except (ValueError, KeyError, FileNotFoundError) as e:
+    except (ValueError, KeyError, FileNotFoundError, ConnectionError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     rows = summarize(args.out)
@@ -139,6 +142,18 @@ def _eval_matrix(args) -> int:
     return 0
 
 
+def _serve(args) -> int:
+    from vla_adapter.serve import serve
+
+    try:
+        serve(args.checkpoint, host=args.host, port=args.port, num_steps=args.num_steps, device=args.device,
+              trust_remote_code=args.trust_remote_code, ready=lambda line: print(line, flush=True))  # fmt: skip
+    except (ValueError, OSError, ImportError) as e:  # OSError: a bad checkpoint path, a port in use
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
 def _bench(args) -> int:
     from vla_adapter.bench import main as bench_main
 
@@ -172,8 +187,12 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=_generate)
     p = sub.add_parser("eval", help="closed-loop success and latency of a checkpoint at several step counts")
     p.add_argument(
-        "--checkpoint", required=True,
+        "--checkpoint", default=None,
         help="a folder written by VLAPolicy.save_pretrained, or a run's checkpoints/ (every step: a learning curve)",
+    )  # fmt: skip
+    p.add_argument(
+        "--policy-server", default=None,
+        help="instead of --checkpoint: a served policy (ws://host:port, vla-adapter serve) run through the same loop",
     )  # fmt: skip
     p.add_argument("--suite", required=True, help="a LIBERO suite (libero_object) or metaworld:<task>[,<task>...]")
     p.add_argument("--tasks", default=None, help="comma-separated task ids (default: all tasks of the suite)")
@@ -205,6 +224,16 @@ def main(argv: list[str] | None = None) -> int:
         "--trust-remote-code", action="store_true", help="let the checkpoint's backbone run its own Python (read it)"
     )
     p.set_defaults(func=_eval)
+    p = sub.add_parser("serve", help="serve a checkpoint over openpi's websocket protocol (for robots, sim loops)")
+    p.add_argument("--checkpoint", required=True, help="a folder written by VLAPolicy.save_pretrained")
+    p.add_argument("--host", default="0.0.0.0", help="address to listen on")
+    p.add_argument("--port", type=int, default=8000, help="port to listen on (0: any free port, printed)")
+    p.add_argument("--num-steps", type=int, default=None, help="inference steps (default: the head's)")
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument(
+        "--trust-remote-code", action="store_true", help="let the checkpoint's backbone run its own Python (read it)"
+    )
+    p.set_defaults(func=_serve)
     p = sub.add_parser("eval-matrix", help="make eval: train (or reuse) every head, evaluate at each step count")
     p.add_argument("--preset", default="full", help="full (make eval, ~60 min on 2 cores) or quick (small)")
     p.add_argument("--out", default=None, help="results folder (default eval/results, quick: eval/results/quick)")

@@ -249,6 +249,7 @@ def evaluate(
     device: str = "cpu",
     first_episode: int = 0,
     trust_remote_code: bool = False,
+    policy_server: str | None = None,
 ) -> list[dict]:
     """Runs every (task, num_steps, episode) not yet in ``out_dir/episodes.jsonl``; returns all its records.
 
@@ -260,6 +261,8 @@ def evaluate(
     camera (every step rendered). ``first_episode``: episodes ``first_episode ..`` (LIBERO init states /
     Meta-World positions), e.g. past the ones a generated training set used, to evaluate on held-out starts.
     ``trust_remote_code``: see ``VLAPolicy.from_pretrained`` (never taken from the checkpoint's files).
+    ``policy_server``: instead of ``checkpoint_dir``, a policy served by ``vla-adapter serve`` (``ws://host:port``),
+    run through the same loop (its checkpoint digest comes from the server; ``device`` is the server's).
     """
     import torch
 
@@ -280,13 +283,22 @@ def evaluate(
     from vla_adapter.bench import check_device
 
     check_device(device)
-    ckpt = Path(checkpoint_dir)
-    if not ckpt.is_dir():
-        raise FileNotFoundError(f"checkpoint directory {str(ckpt)!r} does not exist")
+    if (checkpoint_dir is None) == (policy_server is None):
+        raise ValueError("give one of a checkpoint and a policy server")
+    if policy_server is None and not Path(checkpoint_dir).is_dir():
+        raise FileNotFoundError(f"checkpoint directory {str(checkpoint_dir)!r} does not exist")
     kind, task_list = parse_eval_suite(suite, tasks)
     task_list = list(dict.fromkeys(task_list))  # a repeated task is run once
     files.check_writable_folder(out_dir, "--out")  # before the policy loads
-    policy = VLAPolicy.from_pretrained(ckpt, device=device, trust_remote_code=trust_remote_code).eval()
+    if policy_server is None:
+        ckpt = Path(checkpoint_dir)
+        policy = VLAPolicy.from_pretrained(ckpt, device=device, trust_remote_code=trust_remote_code).eval()
+        digest, source = checkpoint_digest(ckpt), portable_path(ckpt)
+    else:
+        from vla_adapter.serve import RemotePolicy
+
+        policy = RemotePolicy(policy_server)
+        digest, source = policy.metadata.get("checkpoint_sha256", "unknown"), policy_server
     cfg = policy.config
     resolution, fast_render = _as_trained(policy.training_data, kind, task_list, resolution, fast_render,
                                           range(first_episode, first_episode + episodes_per_task))  # fmt: skip
@@ -302,7 +314,6 @@ def evaluate(
         raise ValueError(f"checkpoint reads cameras {missing} that {suite} at resolution {resolution} does not have")
 
     out = Path(out_dir)
-    digest = checkpoint_digest(ckpt)
     settings = {"checkpoint_sha256": digest, "head": cfg.head, "seed": seed, "resolution": resolution,
                 "fast_render": fast_render, "max_steps": max_steps, "device": str(device)}  # fmt: skip
     check_settings(out, settings)
@@ -310,7 +321,7 @@ def evaluate(
         path = out / EPISODES_FILE
         records = read_episodes(out)
         done = {_key(r) for r in records if r.get("error") is None}  # errored episodes are run again
-        base = {"checkpoint": portable_path(ckpt), "checkpoint_sha256": digest, "suite": suite, "head": cfg.head,
+        base = {"checkpoint": source, "checkpoint_sha256": digest, "suite": suite, "head": cfg.head,
                 "seed": seed}  # fmt: skip
         todo = [
             (task, n, i)
@@ -360,6 +371,8 @@ def evaluate(
             bar.close()
             if env is not None:
                 env.close()
+            if policy_server is not None:
+                policy.close()
         return records
 
 
