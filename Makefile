@@ -37,9 +37,11 @@ eval: install
 eval-quick: install
 	$(VENV)/bin/vla-adapter eval-matrix --preset quick $(ARGS)
 
-# Per-chunk latency of each head at steps 1, 2, 4, 10 behind the same tiny backbone, with ratios.
+# Per-chunk latency of each head at steps 1, 2, 4, 10 behind the same tiny backbone, with ratios; then random-access
+# frame reads from a many-episode MP4 (video datasets).
 bench: install
 	$(VENV)/bin/vla-adapter bench $(ARGS)
+	$(PY) eval/video_decode.py
 
 # The full suite (what CI runs).
 test: install

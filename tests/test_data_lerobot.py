@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from vla_adapter.data import ChunkedDataset, LeRobotDataset, LeRobotWriter, Normalizer, collate, compute_stats
-from vla_adapter.data.lerobot import encode_video
 from vla_adapter.data.stats import RunningStats, load_stats, save_stats
+from vla_adapter.data.video import encode_video
 
 FPS, RES = 10, 16
 LENGTHS = [5, 3]  # two episodes
@@ -71,7 +71,7 @@ def write_v30(root, video=False):
             features[key]["dtype"] = "video"
             path = root / "videos" / key / "chunk-000" / "file-000.mp4"
             path.parent.mkdir(parents=True)
-            encode_video(np.concatenate([ep[key] for ep in eps]), path, FPS)
+            encode_video(np.concatenate([ep[key] for ep in eps]), path, FPS, gop=4)  # reads seek within groups
             for e, row in enumerate(ep_rows):
                 row.update({f"videos/{key}/chunk_index": 0, f"videos/{key}/file_index": 0,
                             f"videos/{key}/from_timestamp": sum(LENGTHS[:e]) / FPS,

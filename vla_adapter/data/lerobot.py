@@ -7,7 +7,8 @@
 v2.1 keeps one parquet file per episode (``data/chunk-000/episode_000000.parquet``) and JSON-lines
 metadata (``meta/episodes.jsonl``, ``meta/tasks.jsonl``); v3.0 concatenates episodes into
 ``data/chunk-000/file-000.parquet`` with parquet metadata (``meta/episodes/``, ``meta/tasks.parquet``).
-Cameras are images in parquet (PNG bytes) or MP4 video (``videos/...``, decoded with PyAV).
+Cameras are images in parquet (PNG bytes) or MP4 video (``videos/...``, one frame read by its timestamp with
+PyAV: ``data/video.py``).
 
 A ``FeatureMap`` says which dataset keys are the cameras, the state, the action and the task; the
 default one detects the LIBERO LeRobot layouts (``observation.images.image`` + ``image2`` or
@@ -18,7 +19,6 @@ the constructor, before any heavy work, with a one-line error naming the episode
 
 from __future__ import annotations
 
-import functools
 import io
 import os
 from dataclasses import dataclass, field
@@ -27,6 +27,9 @@ from pathlib import Path
 import numpy as np
 
 from vla_adapter import files
+from vla_adapter.data.video import VideoFrames
+
+VIDEO_FRAMES = VideoFrames()  # this process's open video files (read by timestamp, see data/video.py)
 
 STATE, ACTION, TASK, IMAGE_PREFIX = "observation.state", "action", "task", "observation.images."
 V21_DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
@@ -93,36 +96,6 @@ def numeric_column(table, key: str) -> np.ndarray:
         flat = pc.list_flatten(col).to_numpy(zero_copy_only=False)
         return flat.astype(np.float64).reshape(len(col), -1)
     return col.to_numpy(zero_copy_only=False).astype(np.float64).reshape(len(col), 1)
-
-
-@functools.lru_cache(maxsize=4)
-def decode_video(path: str) -> tuple[np.ndarray, np.ndarray]:
-    """All frames of an MP4 file: uint8 (T, H, W, 3) and their times in seconds (T,)."""
-    try:
-        import av
-    except ImportError as e:
-        raise ImportError(f"{path} is a video; decoding needs PyAV: pip install av") from e
-    frames, times = [], []
-    with av.open(path) as container:
-        stream = container.streams.video[0]
-        for frame in container.decode(stream):
-            frames.append(frame.to_ndarray(format="rgb24"))
-            times.append(float(frame.pts * stream.time_base))
-    return np.stack(frames), np.asarray(times)
-
-
-def encode_video(frames: np.ndarray, path: str | Path, fps: int) -> None:
-    """uint8 (T, H, W, 3) -> an H.264 MP4 (yuv420p, every frame a keyframe for exact seeks; lossy)."""
-    import av
-
-    with av.open(str(path), "w") as container:
-        stream = container.add_stream("libx264", rate=fps)
-        stream.width, stream.height = frames.shape[2], frames.shape[1]
-        stream.pix_fmt = "yuv420p"
-        stream.options = {"g": "1", "crf": "18"}
-        for img in frames:
-            container.mux(stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")))
-        container.mux(stream.encode())
 
 
 def _decode_image(value) -> np.ndarray:
@@ -337,12 +310,10 @@ class LeRobotDataset:
         key = self.map.cameras[ours]
         if self.features[key]["dtype"] == "video":
             path, start = self._video_path(key, int(self.episode_index[row]))
-            frames, times = decode_video(str(path))
-            t = start + float(self.timestamp[row])
-            i = int(np.argmin(np.abs(times - t)))
-            if abs(times[i] - t) > 0.5 / self.fps:
-                raise ValueError(f"{path}: no video frame at t={t:.3f}s for {self._where(row)}")
-            return frames[i]
+            try:  # the episode's offset in the file (v3.0 packs episodes) + the frame's time in the episode
+                return VIDEO_FRAMES.frame_at(path, start + float(self.timestamp[row]), tolerance=0.5 / self.fps)
+            except ValueError as e:
+                raise ValueError(f"{e} for {self._where(row)}") from None
         try:
             return _decode_image(self.hf.data.column(key)[row].as_py())
         except (OSError, ValueError, TypeError) as e:  # PIL's UnidentifiedImageError is an OSError

@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from vla_adapter import files
-from vla_adapter.data.lerobot import V21_DATA_PATH, V21_VIDEO_PATH, encode_video
+from vla_adapter.data.lerobot import V21_DATA_PATH, V21_VIDEO_PATH
+from vla_adapter.data.video import encode_video
 
 CHUNKS_SIZE = 1000
 INDEX_FEATURES = {
