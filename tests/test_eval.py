@@ -67,6 +67,27 @@ def test_metaworld_eval_records_resumes_and_records_failures(tmp_path):
     assert rows[0]["latency_ms_mean"] > 0 and rows[0]["latency_ms_p95"] >= rows[0]["latency_ms_mean"] * 0.5
 
 
+def test_a_recorded_video_shows_every_step_and_changes_no_action(tmp_path, monkeypatch):
+    from vla_adapter.data.video import decode_video
+    from vla_adapter.envs.metaworld import MetaWorldEnv
+
+    actions = []
+    step = MetaWorldEnv.step
+    monkeypatch.setattr(
+        MetaWorldEnv, "step", lambda self, a, render=True: (actions.append(a), step(self, a, render))[1]
+    )
+    ckpt = _save(tmp_path, "mw", action_dim=4, state_dim=39, image_keys=MW_IMAGE)
+    kw = dict(steps=[2], resolution=32, max_steps=9, progress=False)
+    plain = evaluate(ckpt, "metaworld:reach-v3", None, 1, out_dir=tmp_path / "plain", **kw)
+    filmed = evaluate(ckpt, "metaworld:reach-v3", None, 1, out_dir=tmp_path / "filmed", video=True, **kw)
+    assert "video" not in plain[0] and filmed[0]["video"].endswith("videos/reach-v3_s2_e0_failure_9steps.mp4")
+    frames, times = decode_video(filmed[0]["video"])
+    assert frames.shape == (9, 32, 32, 3) and np.allclose(np.diff(times), 1 / 80)  # Meta-World's 80 Hz
+    # the same actions either way: the policy reads only chunk boundaries' observations, rendered in both runs
+    assert len(actions) == 18
+    np.testing.assert_array_equal(np.stack(actions[:9]), np.stack(actions[9:]))
+
+
 def test_cli_eval_errors_before_heavy_work(tmp_path, capsys):
     assert cli_main(["eval", "--checkpoint", str(tmp_path / "no"), "--suite", "libero_object",
                      "--episodes-per-task", "1", "--out", str(tmp_path / "o")]) == 2  # fmt: skip
@@ -164,7 +185,11 @@ def test_libero_protocol_settling_max_steps_and_success(tmp_path):
     assert rec["error"] is None and rec["success"] is False  # the benchmark's check, on a random policy
     assert rec["env_steps"] == 6 and rec["sim_steps"] == NUM_SETTLE_STEPS + 6  # settling, then max steps
     assert len(rec["policy_ms_per_chunk"]) == 2
-    assert rec["video"].endswith(("0_s1_e0.mp4", "0_s1_e0.gif"))  # the frames the policy saw, every step
+    assert rec["video"].endswith("videos/0_s1_e0_failure_6steps.mp4")
+    from vla_adapter.data.video import decode_video
+
+    frames, times = decode_video(rec["video"])
+    assert frames.shape == (6, 32, 64, 3) and np.allclose(np.diff(times), 1 / 20)  # both cameras, every step, 20 Hz
 
     # the appended state is the generator's: robot state, then target object and basket poses as it records them
     from vla_adapter.envs.libero import LiberoEnv

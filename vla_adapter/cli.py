@@ -218,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
         default=0,
         help="start at this init state / position (e.g. past those a generated training set used)",
     )
-    p.add_argument("--video", action="store_true", help="also write a video per episode (mp4; gif without ffmpeg)")
+    p.add_argument("--video", action="store_true", help="also write an MP4 per episode (cameras side by side)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument(
         "--trust-remote-code", action="store_true", help="let the checkpoint's backbone run its own Python (read it)"

@@ -219,7 +219,7 @@ def run_episode(policy, env, episode: int, num_steps: int, max_steps: int, appen
         if not np.isfinite(action).all():
             raise ValueError(f"policy returned a non-finite action at step {steps}: {action.tolist()}")
         if video_frames is not None:
-            video_frames.append(obs[cfg.image_keys[0]])
+            video_frames.append([obs[k] for k in cfg.image_keys])
         render = video_frames is not None or (steps + 1) % cfg.n_action_steps == 0
         obs, _, success, _ = env.step(action, render=render)
         steps += 1
@@ -257,9 +257,11 @@ def evaluate(
     dataset's camera resolution and ``fast_render`` its render mode: None = what the checkpoint records of its
     training data (64 and fast where it records nothing); a value that differs gets a warning, as do episodes
     that start where the training data did. ``max_steps``: overrides the suite's limit. ``video``:
-    also writes ``out_dir/videos/<task>_s<N>_e<i>.mp4`` (``.gif`` without imageio-ffmpeg) of the first
-    camera (every step rendered). ``first_episode``: episodes ``first_episode ..`` (LIBERO init states /
-    Meta-World positions), e.g. past the ones a generated training set used, to evaluate on held-out starts.
+    also writes ``out_dir/videos/<task>_s<N>_e<i>_<success|failure>_<steps>steps.mp4`` (H.264 at the env's
+    control rate) of the policy's cameras side by side, every step rendered (the policy still reads only the
+    chunk boundaries' observations, so its actions are the same). ``first_episode``: episodes
+    ``first_episode ..`` (LIBERO init states / Meta-World positions), e.g. past the ones a generated training
+    set used, to evaluate on held-out starts.
     ``trust_remote_code``: see ``VLAPolicy.from_pretrained`` (never taken from the checkpoint's files).
     ``policy_server``: instead of ``checkpoint_dir``, a policy served by ``vla-adapter serve`` (``ws://host:port``),
     run through the same loop (its checkpoint digest comes from the server; ``device`` is the server's).
@@ -361,8 +363,13 @@ def evaluate(
                             pass
                     env, env_task = None, None
                 rec["wall_s"] = round(time.perf_counter() - t0, 3)
-                if video and frames:
-                    rec["video"] = _write_video(frames, out / "videos" / f"{task}_s{n}_e{i}.mp4", kind)
+                if video and frames and frames[0]:  # (a Meta-World policy without cameras has none to show)
+                    outcome = "success" if rec["success"] else "failure"
+                    name = f"{task}_s{n}_e{i}_{outcome}_{rec.get('env_steps')}steps.mp4"
+                    try:
+                        rec["video"] = _write_video(frames, out / "videos" / name, env.fps)
+                    except Exception as e:  # noqa: BLE001 - the episode still counts
+                        rec["video_error"] = f"{type(e).__name__}: {e}"
                 _append(path, rec)
                 records = [r for r in records if _key(r) != _key(rec)] + [rec]
                 bar.update(1)
@@ -376,24 +383,16 @@ def evaluate(
         return records
 
 
-def _write_video(frames: list, path: Path, kind: str) -> str | None:
-    """The frames the policy saw (stored orientation): mp4 with imageio-ffmpeg installed, else a GIF (Pillow).
-    None where neither writer works; the evaluation itself still counts."""
-    import importlib.util
+def _write_video(frames: list[list[np.ndarray]], path: Path, fps: int) -> str:
+    """An H.264 MP4 at the env's control rate of what the policy's cameras saw every step (stored orientation),
+    the cameras side by side; odd sizes are padded to even (yuv420p)."""
+    from vla_adapter.data.video import encode_video
 
-    fps = 20 if kind == "libero" else 80
-    if importlib.util.find_spec("imageio_ffmpeg") is None:
-        path, fps = path.with_suffix(".gif"), min(fps, 50)  # GIF frame times are in 1/100 s
-    try:
-        import imageio.v2 as imageio
-
-        path.parent.mkdir(parents=True, exist_ok=True)
-        kwargs = {"fps": fps} if path.suffix == ".mp4" else {"duration": 1000 / fps, "loop": 0}
-        imageio.mimwrite(path, [np.asarray(f) for f in frames], **kwargs)
-        return str(path)
-    except Exception:  # noqa: BLE001
-        path.unlink(missing_ok=True)
-        return None
+    video = np.stack([np.concatenate(cams, axis=1) for cams in frames])  # (T, H, W * cameras, 3)
+    video = np.pad(video, ((0, 0), (0, video.shape[1] % 2), (0, video.shape[2] % 2), (0, 0)))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    encode_video(video, path, fps, gop=fps)
+    return str(path)
 
 
 # ---------------------------------------------------------------- summary

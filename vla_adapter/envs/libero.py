@@ -135,6 +135,8 @@ def get_task(suite: str, task_id: int) -> LiberoTask:
 class LiberoEnv:
     """One LIBERO task. ``resolution=None`` builds it without cameras (fast rollouts, no images)."""
 
+    fps = CONTROL_HZ
+
     def __init__(
         self,
         suite: str,
