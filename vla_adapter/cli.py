@@ -77,13 +77,16 @@ def _eval(args) -> int:
         if (args.checkpoint is None) == (args.policy_server is None):
             raise ValueError("give one of --checkpoint and --policy-server")
         if args.checkpoint is not None and not Path(args.checkpoint).is_dir():
-            raise FileNotFoundError(f"checkpoint directory {args.checkpoint!r} does not exist")
+            from vla_adapter.hub import looks_like_hub_id
+
+            if not looks_like_hub_id(args.checkpoint):
+                raise FileNotFoundError(f"checkpoint directory {args.checkpoint!r} does not exist")
         from vla_adapter.evaluate import evaluate, parse_eval_suite, summarize, write_tables
         from vla_adapter.learning_curve import run_checkpoints
 
         parse_eval_suite(args.suite, tasks)  # unknown suite / task: before the policy loads
-        served = args.policy_server is not None
-        if not served and not (Path(args.checkpoint) / "config.json").is_file() and run_checkpoints(args.checkpoint):
+        run = args.policy_server is None and Path(args.checkpoint).is_dir()
+        if run and not (Path(args.checkpoint) / "config.json").is_file() and run_checkpoints(args.checkpoint):
             return _eval_run(args, tasks, steps)
         evaluate(
             args.checkpoint, args.suite, tasks, args.episodes_per_task, steps=steps or [], out_dir=args.out,
@@ -225,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.set_defaults(func=_eval)
     p = sub.add_parser("serve", help="serve a checkpoint over openpi's websocket protocol (for robots, sim loops)")
-    p.add_argument("--checkpoint", required=True, help="a folder written by VLAPolicy.save_pretrained")
+    p.add_argument("--checkpoint", required=True, help="a folder written by VLAPolicy.save_pretrained, or a hub id")
     p.add_argument("--host", default="0.0.0.0", help="address to listen on")
     p.add_argument("--port", type=int, default=8000, help="port to listen on (0: any free port, printed)")
     p.add_argument("--num-steps", type=int, default=None, help="inference steps (default: the head's)")

@@ -287,8 +287,10 @@ def evaluate(
     check_device(device)
     if (checkpoint_dir is None) == (policy_server is None):
         raise ValueError("give one of a checkpoint and a policy server")
-    if policy_server is None and not Path(checkpoint_dir).is_dir():
-        raise FileNotFoundError(f"checkpoint directory {str(checkpoint_dir)!r} does not exist")
+    if policy_server is None:
+        from vla_adapter.hub import resolve_checkpoint
+
+        checkpoint_dir = resolve_checkpoint(checkpoint_dir)  # a folder, or a hub id's cached snapshot
     kind, task_list = parse_eval_suite(suite, tasks)
     task_list = list(dict.fromkeys(task_list))  # a repeated task is run once
     files.check_writable_folder(out_dir, "--out")  # before the policy loads

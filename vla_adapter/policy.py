@@ -5,7 +5,7 @@
     chunk = policy.predict_action_chunk(obs)          # (B, H, A) in robot units; backbone runs once
     policy.last_timing                                # {"backbone_ms", "head_ms"} of that call
     action = policy.select_action(obs)                # (B, A), from a queue refilled every n_action_steps
-    policy.save_pretrained(d); VLAPolicy.from_pretrained(d)
+    policy.save_pretrained(d); VLAPolicy.from_pretrained(d)   # or a hub id; policy.push_to_hub("user/repo")
     optimizer = torch.optim.AdamW(policy.get_optim_params())   # backbone_lr and head_lr groups
 
 ``config.finetune``: 'full' trains everything and saves everything; 'frozen' runs the backbone without grad;
@@ -271,15 +271,23 @@ class VLAPolicy(nn.Module):
         self.normalizer.save(d / STATS_FILE)
         return d
 
+    def push_to_hub(self, repo_id: str, **kwargs) -> str:
+        """Uploads config, safetensors, normalization and a generated model card (``vla_adapter.hub``)."""
+        from vla_adapter.hub import push_to_hub
+
+        return push_to_hub(self, repo_id, **kwargs)
+
     @classmethod
     def from_pretrained(
         cls, directory: str | Path, device: str | torch.device = "cpu", trust_remote_code: bool = False
     ) -> VLAPolicy:
-        """``trust_remote_code``: the user's own permission to run the backbone folder's Python; a checkpoint
-        file asking for it is refused without it (a downloaded checkpoint must not run code on its say-so)."""
-        d = Path(directory)
-        if not d.is_dir():
-            raise FileNotFoundError(f"checkpoint directory {str(d)!r} does not exist")
+        """``directory``: a checkpoint folder, or a hub id (``user/repo``, from huggingface_hub's cache when there,
+        see ``vla_adapter.hub``). ``trust_remote_code``: the user's own permission to run the backbone folder's
+        Python; a checkpoint file asking for it is refused without it (a downloaded checkpoint must not run code
+        on its say-so)."""
+        from vla_adapter.hub import resolve_checkpoint
+
+        d = resolve_checkpoint(directory)
         missing = [f for f in (CONFIG_FILE, WEIGHTS_FILE, STATS_FILE) if not (d / f).is_file()]
         if missing:
             raise FileNotFoundError(f"checkpoint {str(d)!r} is missing {missing}")

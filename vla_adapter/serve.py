@@ -241,6 +241,9 @@ def serve(checkpoint: str, host: str = "0.0.0.0", port: int = 8000, num_steps: i
         raise ValueError(f"--num-steps must be >= 1, got {num_steps}")
     _require_extra()
     check_device(device)
+    from vla_adapter.hub import resolve_checkpoint
+
+    checkpoint = resolve_checkpoint(checkpoint)  # a folder, or a hub id's cached snapshot
     policy = VLAPolicy.from_pretrained(checkpoint, device=device, trust_remote_code=trust_remote_code)
     server = PolicyServer(policy, num_steps, host, port, metadata={"checkpoint_sha256": checkpoint_digest(checkpoint)})
     stop = threading.Event()
