@@ -211,3 +211,35 @@ def test_resume_settings_are_checked_before_data_and_model(datasets, tmp_path):
         out = run_script([str(RECIPES / script), *common, "--max-steps", "2", "--resume", *extra])
         assert out.returncode == 2 and message in out.stderr, out.stderr[-2000:]
         assert "data:" not in out.stdout and len(out.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_a_config_file_the_saved_resolved_config_and_vla_adapter_train(datasets, tmp_path, capsys):
+    import json
+
+    from vla_adapter.cli import main as cli_main
+
+    (tmp_path / "run.yaml").write_text("train:\n  batch_size: 3\n  warmup_steps: 1\npolicy:\n  image_size: 32\n")
+    common = ["--preset", "debug", "--dataset", str(datasets / "libero"), "--max-steps", "2", "train.tracker=none"]
+    first = tmp_path / "first"
+    assert cli_main(["train", *common, "--config", str(tmp_path / "run.yaml"), "--output-dir", str(first)]) == 0
+    resolved = json.loads((first / "recipe_config.json").read_text())
+    assert resolved["train"]["batch_size"] == 3 and resolved["policy"]["image_size"] == 32
+    assert resolved["policy"]["state_dim"] == 22 and resolved["data"]["append_object_state"] is True  # as trained
+    # the saved file trains the same way again; the flags still apply on top
+    second = tmp_path / "second"
+    assert cli_main(["train", "--config", str(first / "recipe_config.json"), "--output-dir", str(second)]) == 0
+    again = json.loads((second / "recipe_config.json").read_text())
+    assert {**again["train"], "output_dir": None} == {**resolved["train"], "output_dir": None}
+    assert again["policy"] == resolved["policy"] and again["data"] == resolved["data"]
+    capsys.readouterr()
+
+    # a tracker whose package is missing stops in one line, before the data are read
+    assert cli_main(["train", "--dataset", str(tmp_path / "nope"), "train.tracker=wandb"]) == 2
+    assert "train.tracker=wandb needs the wandb package" in capsys.readouterr().err
+    (tmp_path / "bad.json").write_text('{"train": {"batch_sise": 3}}')
+    assert cli_main(["train", "--config", str(tmp_path / "bad.json")]) == 2
+    assert "unknown field 'batch_sise' of train (did you mean 'batch_size'?)" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli_main(["train", "--help"])
+    assert "  train.batch_size = 32" in capsys.readouterr().out  # --help lists every field

@@ -1,5 +1,5 @@
-"""The ``vla-adapter`` command. Subcommands: ``heads``, ``generate`` (scripted demos), ``eval``, ``serve``,
-``bench``, ``version``."""
+"""The ``vla-adapter`` command. Subcommands: ``train``, ``heads``, ``generate`` (scripted demos), ``eval``,
+``serve``, ``bench``, ``version``."""
 
 from __future__ import annotations
 
@@ -170,9 +170,21 @@ def _version(_args) -> int:
     return 0
 
 
+def _train(argv: list[str]) -> int:
+    """``vla-adapter train [--head H] [recipe flags] [key=value ...]``: what the recipes run, for a plain
+    ``pip install`` (``accelerate launch -m vla_adapter.cli train ...`` for several processes)."""
+    from vla_adapter.recipes import main as recipe_main
+
+    return recipe_main(head="flow_inn", argv=argv, description="vla-adapter train: the recipes' trainer")
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["train"]:  # the recipes' own parser takes everything after it (--help lists every field)
+        return _train(argv[1:])
     parser = argparse.ArgumentParser(prog="vla-adapter", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("train", help="train a policy as the recipes do (--head, --preset, key=value; --help: fields)")
     p = sub.add_parser("heads", help="list the registered action heads and their options")
     p.add_argument("-v", "--verbose", action="store_true", help="print every option with its default")
     p.set_defaults(func=_heads)

@@ -208,9 +208,72 @@ def name_in(obj, name: str) -> bool:
     return any(f.name == name for f in dataclasses.fields(obj))
 
 
+RESOLVED_CONFIG = "recipe_config.json"  # at the run root: every field of the three parts, as the run used them
+
+
+def fields_help(head: str) -> str:
+    """Every config field with its default-preset value: the recipes' --help epilog."""
+    cfg = preset("default", head)
+    lines = ["config fields (key=value overrides, or a --config file), with the default preset's values:"]
+    for part in dataclasses.fields(cfg):
+        obj = getattr(cfg, part.name)
+        for f in dataclasses.fields(obj):
+            lines.append(f"  {part.name}.{f.name} = {json.dumps(getattr(obj, f.name))}")
+    return "\n".join(lines)
+
+
+def read_config_file(path: str) -> dict:
+    """{part: {field: value}} (or flat {"part.field": value}) from a JSON or YAML file, as flat pairs."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"--config {path!r} does not exist")
+    if p.suffix in (".yaml", ".yml"):
+        try:
+            import yaml
+        except ImportError:
+            raise ValueError(f"--config {path}: reading YAML needs PyYAML (pip install pyyaml), or give JSON") from None
+        try:
+            data = yaml.safe_load(p.read_text())
+        except yaml.YAMLError as e:
+            raise ValueError(f"--config {path} is not valid YAML ({str(e).splitlines()[0]})") from None
+    else:
+        data = files.read_json(p)
+    if not isinstance(data, dict):
+        raise ValueError(f"--config {path} must hold a mapping of config parts to fields")
+    flat = {}
+    for key, value in data.items():
+        if isinstance(value, dict) and key in {f.name for f in dataclasses.fields(RecipeConfig)}:
+            flat.update({f"{key}.{k}": v for k, v in value.items()})
+        else:
+            flat[key] = value
+    return flat
+
+
+def save_resolved_config(cfg: RecipeConfig, policy_cfg: PolicyConfig) -> Path:
+    """``<output_dir>/recipe_config.json``: what the run used (the policy's dims as the data set them); pass it
+    back with --config to train the same way."""
+    path = Path(cfg.train.output_dir) / RESOLVED_CONFIG
+    path.parent.mkdir(parents=True, exist_ok=True)
+    resolved = {"policy": policy_cfg.to_dict(), "train": dataclasses.asdict(cfg.train),
+                "data": dataclasses.asdict(cfg.data)}  # fmt: skip
+    for key in ("resume", "overwrite"):  # how this launch treated the folder, not how to train
+        resolved["train"].pop(key, None)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(resolved, indent=2) + "\n")
+    os.replace(tmp, path)
+    return path
+
+
 def parse_args(argv: list[str] | None, head: str, description: str = "") -> RecipeConfig:
-    p = argparse.ArgumentParser(description=description or __doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        description=description or __doc__.splitlines()[0], epilog=fields_help(head),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )  # fmt: skip
     p.add_argument("--preset", default="default", help=f"one of {', '.join(PRESETS)} (default: default)")
+    p.add_argument(
+        "--config", help="a JSON or YAML file of {policy: {...}, train: {...}, data: {...}} fields applied on the "
+        f"preset (flags and key=value apply on top); a run's {RESOLVED_CONFIG} is one",
+    )  # fmt: skip
     p.add_argument("--head", default=head, help=f"action head (default: {head})")
     p.add_argument("--max-steps", type=int, help="optimizer steps")
     p.add_argument("--output-dir", help="checkpoints/ and logs/ go here")
@@ -222,6 +285,8 @@ def parse_args(argv: list[str] | None, head: str, description: str = "") -> Reci
     p.add_argument("overrides", nargs="*", metavar="key=value", help="any config field, e.g. train.batch_size=4")
     args = p.parse_intermixed_args(argv)  # key=value overrides before and after the flags
     cfg = preset(args.preset, args.head)
+    for key, value in (read_config_file(args.config) if args.config else {}).items():
+        apply_override(cfg, key, value)
     flags = {
         "train.max_steps": args.max_steps, "train.output_dir": args.output_dir, "data.dataset": args.dataset,
         "train.save_every": args.save_every, "train.seed": args.seed, "policy.seed": args.seed,
@@ -329,11 +394,19 @@ def run(cfg: RecipeConfig) -> Path:
     from vla_adapter.data.chunking import collate
     from vla_adapter.heads import head_config
     from vla_adapter.policy import VLAPolicy
-    from vla_adapter.train import OutputLock, check_processes, check_resume_compatible, prepare_output_dir, train
+    from vla_adapter.train import (
+        OutputLock,
+        check_processes,
+        check_resume_compatible,
+        check_tracker,
+        prepare_output_dir,
+        train,
+    )
 
     # cpu=True where there is no GPU: otherwise a CPU launch of several processes initializes as one.
     state = PartialState(cpu=not torch.cuda.is_available())
     check_processes(state.num_processes)  # refuse bad launches, bad head options and a mixed-up output folder
+    check_tracker(cfg.train.tracker)
     pol = cfg.policy  # (dims and feature width are placeholders here: the data and backbone set them later)
     head_config(pol.head, action_dim=pol.action_dim, horizon=pol.horizon, feature_dim=64, state_dim=pol.state_dim,
                 num_taps=len(pol.layers), **pol.head_options)  # fmt: skip
@@ -346,6 +419,8 @@ def run(cfg: RecipeConfig) -> Path:
         dataset, stats, policy_cfg = load_data(cfg)
         policy = VLAPolicy(policy_cfg, stats=stats)
         policy.training_data = describe_data(dataset, cfg)  # saved in every checkpoint's config.json
+        if state.is_main_process:
+            save_resolved_config(cfg, policy_cfg)
         note = " (privileged object state appended to observation.state)" if cfg.data.append_object_state else ""
         print(f"data: {len(dataset)} frames, action {policy_cfg.action_dim}-d, state {policy_cfg.state_dim}-d{note}")
         last = train(policy, dataset, cfg.train, collate)

@@ -156,6 +156,19 @@ def check_processes(world: int) -> None:
         raise TrainingError(f"accelerate asks for {world} processes but this machine has {available} {what}")
 
 
+def check_tracker(tracker: str) -> None:
+    """One line, before any heavy work, when the tracker's package is missing (accelerate would train without
+    logging at all)."""
+    import importlib.util
+
+    package = {"tensorboard": "tensorboard", "wandb": "wandb"}.get(tracker)
+    if package and importlib.util.find_spec(package) is None:
+        raise TrainingError(
+            f"train.tracker={tracker} needs the {package} package: pip install {package} "
+            "(or train.tracker=tensorboard / none)"
+        )
+
+
 REPLACED = ".replaced"  # in output_dir: the run an --overwrite replaces, kept until the new run's first checkpoint
 
 
@@ -302,6 +315,7 @@ def train(policy: VLAPolicy, dataset, cfg: TrainConfig, collate_fn, *, accelerat
     from accelerate import Accelerator
     from accelerate.utils import DistributedDataParallelKwargs, set_seed
 
+    check_tracker(cfg.tracker)
     if accelerator is None:
         mp = cfg.mixed_precision
         if mp == "auto":
