@@ -185,6 +185,57 @@ def test_flow_inn_multistep_is_euler_then_adapter():
     assert torch.allclose(y.norm(dim=-1), torch.ones(B), atol=1e-4)
 
 
+@pytest.mark.parametrize("name", sorted(HEADS))
+def test_every_head_reads_the_state(name):
+    """With random weights (zero-init output layers would hide everything), the sampled chunk and the loss's
+    gradient depend on the state: fails if a head drops its state token (the only state path by default)."""
+    h = head(name).eval()
+    with torch.no_grad():
+        for p in h.parameters():
+            p.normal_(std=0.3)
+    f, noise = features(), torch.randn(B, H, A)
+    s1, s2 = torch.randn(B, S), torch.randn(B, S)
+    a1, a2 = h.sample_actions(f, s1, num_steps=2, noise=noise), h.sample_actions(f, s2, num_steps=2, noise=noise)
+    assert (a1 - a2).abs().amax(dim=(1, 2)).min() > 1e-4  # every sample's chunk moves with its state
+    state = s1.clone().requires_grad_()
+    h.compute_loss(f, torch.randn(B, H, A), state, noise=noise, time=torch.rand(B))["loss"].backward()
+    assert state.grad.abs().sum(dim=1).min() > 0
+
+
+def test_flow_inn_padded_estimate_entries_cannot_move_the_real_ones():
+    """The padded entries of x̂ are replaced by the (zeroed) target before the adapter: whatever the velocity
+    says there, the reconstruction and latent terms of the chunk are unchanged (fails without that guard)."""
+    h = head("flow_inn", sphere_radius=2.0)
+    with torch.no_grad():
+        for net in h.inn.nets:  # a non-trivial adapter mixes every entry of a chunk
+            net[-1].weight.normal_(std=0.3)
+    f, state = features(), torch.randn(B, S)
+    mask = torch.ones(B, H, A)
+    mask[:, -1] = 0  # the last step of every chunk is padding
+    x1, x_t, v, t = torch.randn(B, H, A) * mask, torch.randn(B, H, A), torch.randn(B, H, A), torch.rand(B)
+    garbage = v.clone()
+    garbage[:, -1] = 1e3
+    ctx = h.encode(f, state)
+    zero = torch.tensor(0.0)
+    ref = h.loss_terms(zero, x_t=x_t, t=t, v=v, x1=x1, mask=mask, ctx=ctx)
+    got = h.loss_terms(zero, x_t=x_t, t=t, v=garbage, x1=x1, mask=mask, ctx=ctx)
+    assert ref["recon_loss"] > 1e-3 and torch.equal(ref["recon_loss"], got["recon_loss"])
+
+
+@pytest.mark.parametrize("steps", [1, 3])
+def test_flow_inn_samples_map_onto_its_sphere(steps):
+    """Independent of how the head composes them: g(sampled chunk) has norm r for every sample. Fails if the
+    adapter or the sphere projection is skipped at inference."""
+    h = head("flow_inn", sphere_radius=2.5).eval()
+    with torch.no_grad():
+        for p in h.parameters():
+            p.normal_(std=0.3)
+    f, state = features(), torch.randn(B, S)
+    chunk = h.sample_actions(f, state, num_steps=steps, noise=torch.randn(B, H, A))
+    cond = h.adapter_cond(f.pooled(-1))
+    assert torch.allclose(h.inn(chunk.reshape(B, -1), cond).norm(dim=-1), torch.full((B,), 2.5), atol=1e-4)
+
+
 def test_flow_inn_takes_per_step_masks_only():
     """One padded entry used to drop its chunk from the latent term silently (latent 0); now it is refused."""
     h = head("flow_inn")
