@@ -4,6 +4,13 @@ import torch
 
 B, H, A, S = 2, 4, 7, 8
 TASKS = ["put the bowl on the plate", "pick up the alphabet soup and place it in the basket"]
+# Every registered head at a size the policy tests train in a few steps.
+SMALL = {
+    "pi": {"width": 32, "num_layers": 3},
+    "groot": {"width": 32, "num_blocks": 2, "num_context_layers": 1, "num_future_tokens": 2},
+    "flow_inn": {"velocity": {"width": 32, "num_blocks": 2, "num_context_layers": 1}, "inn_hidden": 32},
+    "l1": {"network_options": {"width": 32, "num_blocks": 2, "num_context_layers": 1, "num_future_tokens": 2}},
+}
 
 
 def make_batch(b: int = B, with_action: bool = True, pad_last: bool = False) -> dict:

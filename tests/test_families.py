@@ -3,18 +3,13 @@
 import numpy as np
 import pytest
 import torch
-from batches import TASKS, A, B, H, make_batch
+from batches import SMALL, TASKS, A, B, H, make_batch
 
 from vla_adapter import PolicyConfig, VLAPolicy
 from vla_adapter.backbones import TINY_BUILDERS, VLMBackbone
 from vla_adapter.backbones.families import find_decoder
 from vla_adapter.heads import HEADS
 
-SMALL = {
-    "pi": {"width": 32, "num_layers": 3},
-    "groot": {"width": 32, "num_blocks": 2, "num_context_layers": 1, "num_future_tokens": 2},
-    "flow_inn": {"velocity": {"width": 32, "num_blocks": 2, "num_context_layers": 1}, "inn_hidden": 32},
-}
 # family -> (builder options, the family's name, the prompt of one sample with two cameras and "open it")
 FAMILIES = {
     "tiny-qwen3-vl": (

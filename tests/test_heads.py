@@ -18,8 +18,9 @@ SMALL = {
         "inn_hidden": 32,
         "adapter_cond_dim": 16,
     },
+    "l1": {"network_options": {"width": 32, "num_blocks": 4, "num_context_layers": 1, "num_future_tokens": 2}},
 }
-DEFAULT_STEPS = {"pi": 10, "groot": 4, "flow_inn": 1}
+DEFAULT_STEPS = {"pi": 10, "groot": 4, "flow_inn": 1, "l1": 1}
 
 
 def head(name, **extra):
@@ -33,7 +34,7 @@ def features(b=B, length=L):
 
 
 def test_registry_and_defaults():
-    assert set(HEADS) == {"pi", "groot", "flow_inn"}
+    assert set(HEADS) == {"pi", "groot", "flow_inn", "l1"}
     for name, steps in DEFAULT_STEPS.items():
         assert make_head(name, action_dim=A, horizon=H, feature_dim=D).config.num_steps == steps
     assert make_head("pi", action_dim=A, horizon=H, feature_dim=D).config.time_schedule == "openpi_beta"
@@ -47,7 +48,7 @@ def test_shapes_and_loss_parts(name):
     f, actions, state = features(), torch.randn(B, H, A), torch.randn(B, S)
     out = h.compute_loss(f, actions, state)
     assert out["loss"].dim() == 0 and torch.isfinite(out["loss"])
-    assert "flow_loss" in out
+    assert ("l1_loss" if name == "l1" else "flow_loss") in out
     if name == "flow_inn":
         assert {"recon_loss", "latent_loss"} <= set(out)
     out["loss"].backward()
@@ -80,12 +81,12 @@ def test_padding_is_masked_out(name):
             h.compute_loss(f, actions, state, dim_mask)
         return
     torch.manual_seed(1)
-    a = h.compute_loss(f, actions, state, dim_mask)["flow_loss"]
+    a = h.compute_loss(f, actions, state, dim_mask)["loss"]
     torch.manual_seed(1)
-    assert torch.allclose(a, h.compute_loss(f, changed, state, dim_mask)["flow_loss"])
+    assert torch.allclose(a, h.compute_loss(f, changed, state, dim_mask)["loss"])
 
 
-@pytest.mark.parametrize("name", sorted(HEADS))
+@pytest.mark.parametrize("name", sorted(set(HEADS) - {"l1"}))
 def test_sampling_is_deterministic_given_noise(name):
     h = head(name).eval()
     f, state, noise = features(), torch.randn(B, S), torch.randn(B, H, A)
@@ -94,6 +95,21 @@ def test_sampling_is_deterministic_given_noise(name):
     a2 = h.sample_actions(f, state, num_steps=3, noise=noise)
     assert torch.equal(a1, a2)
     assert not torch.allclose(a1, h.sample_actions(f, state, num_steps=3, noise=torch.randn(B, H, A)))
+
+
+def test_l1_is_a_noise_free_regression_with_an_l1_loss():
+    """l1 ignores noise and step count, and its loss is the mean absolute error over the real entries, computed
+    here from its own prediction."""
+    h = head("l1").eval()
+    f, state, actions = features(), torch.randn(B, S), torch.randn(B, H, A)
+    pred = h.sample_actions(f, state)
+    assert torch.equal(pred, h.sample_actions(f, state, num_steps=5, noise=torch.randn(B, H, A)))
+    mask = torch.ones(B, H, dtype=torch.bool)
+    mask[0, -3:] = False
+    want = (pred - actions).abs()[mask].mean()
+    got = h.compute_loss(f, actions, state, mask, noise=torch.randn(B, H, A), time=torch.rand(B))["loss"]
+    assert torch.allclose(got, want, atol=1e-6)
+    assert not torch.allclose(got, (pred - actions).pow(2)[mask].mean())  # L1, not MSE
 
 
 @pytest.mark.parametrize("num_layers", [1, 2, 3, 4, 5, 6, 7, 12])
@@ -158,7 +174,7 @@ def test_default_steps_and_context_computed_once(name):
     assert kv["n"] == len(ctx_proj)  # each projection once per call
     steps["n"] = kv["n"] = 0
     h.sample_actions(f, state, num_steps=7)
-    assert steps["n"] == 7 and kv["n"] == len(ctx_proj)
+    assert steps["n"] == (1 if name == "l1" else 7) and kv["n"] == len(ctx_proj)  # l1: one pass, whatever asked
     for handle in h1 + h2:
         handle.remove()
 
@@ -357,7 +373,7 @@ def test_options(name, options):
 
 
 def test_bad_input():
-    with pytest.raises(ValueError, match=r"unknown head 'flow-inn' \(did you mean 'flow_inn'\?\).*groot, pi"):
+    with pytest.raises(ValueError, match=r"unknown head 'flow-inn' \(did you mean 'flow_inn'\?\).*groot, l1, pi"):
         make_head("flow-inn", action_dim=A, horizon=H, feature_dim=D)
     with pytest.raises(ValueError, match="unknown option.*'widht'"):
         make_head("pi", action_dim=A, horizon=H, feature_dim=D, widht=3)

@@ -5,17 +5,11 @@ import json
 import batches
 import pytest
 import torch
-from batches import A, B, H, S
+from batches import SMALL, A, B, H, S
 
 from vla_adapter import PolicyConfig, VLAPolicy
 from vla_adapter.data.normalize import Normalizer
 from vla_adapter.heads import HEADS
-
-SMALL = {
-    "pi": {"width": 32, "num_layers": 3},
-    "groot": {"width": 32, "num_blocks": 2, "num_context_layers": 1, "num_future_tokens": 2},
-    "flow_inn": {"velocity": {"width": 32, "num_blocks": 2, "num_context_layers": 1}, "inn_hidden": 32},
-}
 
 
 def stats():
@@ -198,7 +192,7 @@ def test_python_api_observations(policy):
 
 
 def test_bad_configs_and_checkpoints(policy, tmp_path):
-    with pytest.raises(ValueError, match="unknown head 'diffusion'.*known heads: flow_inn, groot, pi"):
+    with pytest.raises(ValueError, match="unknown head 'diffusion'.*known heads: flow_inn, groot, l1, pi"):
         VLAPolicy(PolicyConfig(head="diffusion"))
     with pytest.raises(ValueError, match="n_action_steps"):
         PolicyConfig(horizon=4, n_action_steps=5)

@@ -92,6 +92,7 @@ _DIT = {"width": 128, "num_blocks": 4, "num_future_tokens": 0, "num_context_laye
 CPU_HEAD_OPTIONS = {
     "flow_inn": {"velocity": _DIT, "inn_hidden": 128},
     "groot": _DIT,
+    "l1": {"network_options": _DIT},  # the same DiT as a one-pass regressor
     # pi0.5's time conditioning (adaptive norms): on a state-only conditional problem pi0's time-into-the-action-
     # tokens MLP left sampled MSE at 0.42 of the target variance after 1500 steps against 0.065 with adanorm
     # (openpi's 4e-3 minimum sinusoid period feeds the tokens near-random features at this scale)

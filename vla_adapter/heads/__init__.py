@@ -1,6 +1,6 @@
-"""Action heads, registered by name: ``make_head("pi" | "groot" | "flow_inn", ...)``."""
+"""Action heads, registered by name: ``make_head("pi" | "groot" | "flow_inn" | "l1", ...)``."""
 
-from vla_adapter.heads import flow_inn, groot, pi  # noqa: F401  (registers the heads)
+from vla_adapter.heads import flow_inn, groot, l1, pi  # noqa: F401  (registers the heads)
 from vla_adapter.heads.base import (
     HEADS,
     ActionHead,
@@ -14,6 +14,7 @@ from vla_adapter.heads.flow import FlowHeadConfig, FlowMatchingHead
 from vla_adapter.heads.flow_inn import FlowINNHead, FlowINNHeadConfig
 from vla_adapter.heads.groot import GrootHead, GrootHeadConfig
 from vla_adapter.heads.inn import AdditiveCouplingINN
+from vla_adapter.heads.l1 import L1Head, L1HeadConfig
 from vla_adapter.heads.pi import PiHead, PiHeadConfig
 
 __all__ = [
@@ -28,6 +29,8 @@ __all__ = [
     "GrootHead",
     "GrootHeadConfig",
     "HeadConfig",
+    "L1Head",
+    "L1HeadConfig",
     "PiHead",
     "PiHeadConfig",
     "head_config",
