@@ -131,6 +131,26 @@ def test_save_load_round_trip(name, tmp_path):
     assert loaded.normalizer.to_dict() == policy.normalizer.to_dict()
 
 
+def test_save_from_a_gathered_state_dict(tmp_path):
+    """What the trainer writes under FSDP: the whole weights gathered as separate copies (tied weights too, which
+    safetensors would refuse as shared storage and load_model as two names). Written once each, as save_model does."""
+    from safetensors.torch import load_file
+
+    torch.manual_seed(0)
+    policy = make_policy().eval()
+    policy.save_pretrained(tmp_path / "own")
+    gathered = {k: v.clone() for k, v in policy.state_dict().items()}  # no storage shared any more
+    policy.save_pretrained(tmp_path / "gathered", state_dict=gathered)
+    policy.save_pretrained(tmp_path / "shared", state_dict=policy.state_dict())  # tied tensors still shared
+    own = load_file(str(tmp_path / "own" / "model.safetensors"))
+    assert len(own) < len(gathered)  # the tiny Qwen3-VL ties its embeddings: one name is not written
+    for name in ("gathered", "shared"):
+        got = load_file(str(tmp_path / name / "model.safetensors"))
+        assert len(got) == len(own)  # each tied group once (the name kept may differ: any one loads)
+        loaded = VLAPolicy.from_pretrained(tmp_path / name)
+        assert all(torch.equal(v, gathered[k]) for k, v in loaded.state_dict().items())
+
+
 def test_frozen_backbone_gets_no_gradient():
     torch.manual_seed(0)
     policy = make_policy("pi", finetune="frozen")

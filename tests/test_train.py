@@ -43,6 +43,26 @@ def test_few_steps_write_loadable_checkpoints(tmp_path):
     assert policy.config.head == "flow_inn"
 
 
+def test_checkpoints_are_written_from_accelerates_gathered_state_dict(tmp_path, monkeypatch):
+    """Under FSDP only accelerate's get_state_dict holds the whole weights: the trainer must save those, not the
+    module's own (sharded) tensors. FSDP itself needs GPUs; here the call and what is written from it are checked."""
+    import accelerate
+
+    calls, real = [], accelerate.Accelerator.get_state_dict
+
+    def recorded(self, model, unwrap=True):
+        state = real(self, model, unwrap)
+        calls.append(state)
+        return {k: v.clone() for k, v in state.items()}  # separate copies, as a gather returns
+
+    monkeypatch.setattr(accelerate.Accelerator, "get_state_dict", recorded)
+    last = train_tiny.run(str(tmp_path), {"max_steps": 2, "save_every": 1}, finetune="full")
+    assert len(calls) == 2  # one per checkpoint
+    saved = weights(last)
+    assert all(torch.equal(saved[k], calls[-1][k]) for k in saved)
+    VLAPolicy.from_pretrained(last / "policy")  # strict load: the tied embedding is written once
+
+
 def test_refuses_another_runs_output_dir_and_mismatched_resume(tmp_path):
     train_tiny.run(str(tmp_path), {"max_steps": 1, "save_every": 1}, finetune="frozen")
     with pytest.raises(TrainingError, match="holds another run's checkpoints.*--resume.*--overwrite"):

@@ -121,11 +121,11 @@ class VLAPolicy(nn.Module):
             groups.insert(0, {"name": "backbone", "params": backbone, "lr": self.config.backbone_lr})
         return groups
 
-    def _saved_state(self) -> dict[str, torch.Tensor]:
+    def _saved_state(self, state: dict[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
         """What a checkpoint holds with LoRA: the adapters and every non-backbone parameter (the head)."""
         return {
             k: v.detach().contiguous()
-            for k, v in self.state_dict().items()
+            for k, v in (self.state_dict() if state is None else state).items()
             if not k.startswith("backbone.") or ".lora_" in k
         }
 
@@ -253,8 +253,11 @@ class VLAPolicy(nn.Module):
         self._queue.clear()
 
     # ---------------------------------------------------------------- files
-    def save_pretrained(self, directory: str | Path) -> Path:
-        """config.json + model.safetensors + normalization.json (with LoRA, the weights are adapters + head)."""
+    def save_pretrained(self, directory: str | Path, state_dict: dict[str, torch.Tensor] | None = None) -> Path:
+        """config.json + model.safetensors + normalization.json (with LoRA, the weights are adapters + head).
+
+        ``state_dict``: the weights to write instead of the module's own, e.g. ``accelerator.get_state_dict(model)``
+        (the trainer's, which gathers a sharded FSDP model's whole weights on the main process)."""
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
         meta = {
@@ -265,9 +268,11 @@ class VLAPolicy(nn.Module):
         }
         (d / CONFIG_FILE).write_text(json.dumps(meta, indent=2))
         if self.config.finetune == "lora":
-            save_file(self._saved_state(), str(d / WEIGHTS_FILE))
+            save_file(self._saved_state(state_dict), str(d / WEIGHTS_FILE))
+        elif state_dict is None:
+            save_model(self, str(d / WEIGHTS_FILE))  # tied weights (shared storage) once
         else:
-            save_model(self, str(d / WEIGHTS_FILE))
+            save_file(_without_shared(state_dict, _tied_aliases(self)), str(d / WEIGHTS_FILE))
         self.normalizer.save(d / STATS_FILE)
         return d
 
@@ -341,3 +346,33 @@ def _check_tensor(x, shape: tuple, name: str) -> None:
     if not torch.isfinite(x).all():
         bad = (~torch.isfinite(x)).nonzero()[0].tolist()
         raise ValueError(f"{name} contains NaN or inf (first at index {bad})")
+
+
+def _tied_aliases(module: torch.nn.Module) -> set[str]:
+    """State-dict names that alias an earlier one (tied weights), read from the module's structure, so no
+    collective runs (an FSDP wrapper's own prefixes are dropped from the names)."""
+    first: dict[int, str] = {}
+    aliases = set()
+    named = [*module.named_parameters(remove_duplicate=False), *module.named_buffers(remove_duplicate=False)]
+    for name, t in named:
+        name = name.replace("_fsdp_wrapped_module.", "").replace("_checkpoint_wrapped_module.", "")
+        if id(t) in first:
+            aliases.add(name)
+        else:
+            first[id(t)] = name
+    return aliases
+
+
+def _without_shared(state: dict[str, torch.Tensor], aliases: set[str]) -> dict[str, torch.Tensor]:
+    """The tensors of a state dict, each once: tied weights are one tensor under two names (safetensors refuses
+    to write shared storage, and ``load_model`` refuses a file holding both names). ``aliases``: the names to
+    drop even where a gathered state dict holds them as separate copies."""
+    kept, seen = {}, set()
+    for name, t in state.items():
+        t = t.detach()
+        view = (t.untyped_storage().data_ptr(), t.storage_offset(), tuple(t.shape), tuple(t.stride()))
+        if name in aliases or (t.numel() and view in seen):
+            continue
+        seen.add(view)
+        kept[name] = t.cpu().contiguous()
+    return kept

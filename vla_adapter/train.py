@@ -394,6 +394,9 @@ def train(policy: VLAPolicy, dataset, cfg: TrainConfig, collate_fn, *, accelerat
             tmp.mkdir(parents=True)
         accelerator.wait_for_everyone()
         ckpt.write_json(tmp / f"rng_rank{rank}.json", ckpt.rng_state())
+        # Every process takes part: under FSDP this gathers the whole weights on the main one (EMA, refused with
+        # FSDP, keeps its own full copy instead).
+        weights = accelerator.get_state_dict(model) if ema is None else None
         if is_main:
             if ema is not None:
                 ckpt.save_tensors(ckpt.trainable_state(unwrapped), tmp / "raw.safetensors")
@@ -401,7 +404,7 @@ def train(policy: VLAPolicy, dataset, cfg: TrainConfig, collate_fn, *, accelerat
                 with _swapped(unwrapped, ema):
                     unwrapped.save_pretrained(tmp / "policy")
             else:
-                unwrapped.save_pretrained(tmp / "policy")
+                unwrapped.save_pretrained(tmp / "policy", state_dict=weights)
             ckpt.save_optimizer(optimizer, tmp)
             ckpt.write_json(
                 tmp / "state.json",
