@@ -320,7 +320,7 @@ def write_results(cfg: MatrixConfig, out: Path) -> list[dict]:
     md.write_text(body)
     shutil.copyfile(PAPER_TABLES, out / "paper_tables.md")
     if rows:
-        plot(rows, out)
+        plot(rows, out, cfg.heads)
     return rows
 
 
@@ -347,8 +347,9 @@ def per_task(cfg: MatrixConfig, out: Path) -> str:
     return "\n".join(parts)
 
 
-def plot(rows: list[dict], out: Path) -> list[Path]:
-    """success_vs_steps.png (with the 95% intervals) and latency_vs_steps.png, one panel per suite."""
+def plot(rows: list[dict], out: Path, heads: tuple = HEADS) -> list[Path]:
+    """success_vs_steps.png (with the 95% intervals) and latency_vs_steps.png, one panel per suite, a line per
+    head of ``heads`` (the matrix config's)."""
     from vla_adapter.envs import rendering_defaults
 
     rendering_defaults()  # MPLCONFIGDIR inside the project
@@ -365,7 +366,7 @@ def plot(rows: list[dict], out: Path) -> list[Path]:
     ]:
         fig, axes = plt.subplots(1, len(suites), figsize=(5 * len(suites), 3.8), squeeze=False)
         for ax, suite in zip(axes[0], suites, strict=True):
-            for head in HEADS:
+            for head in heads:
                 rs = [r for r in rows if r["suite"] == suite and r["head"] == head and r.get(key) is not None]
                 rs.sort(key=lambda r: r["num_steps"])
                 if not rs:
