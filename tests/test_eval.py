@@ -104,7 +104,9 @@ def test_cli_eval_errors_before_heavy_work(tmp_path, capsys):
     assert (tmp_path / "o" / "summary.csv").is_file()
     with pytest.raises(ValueError, match="state_dim 9 matches no libero state layout"):
         state_layout("libero", 9)
-    assert state_layout("libero", 8) is False and state_layout("libero", 22) is True
+    assert state_layout("libero", 8) is False and state_layout("libero", 28) is True
+    with pytest.raises(ValueError, match="before it gained hand-relative positions: retrain"):
+        state_layout("libero", 22)  # a checkpoint of the old 14-d object state
 
 
 def test_observation_matches_a_stored_demonstration_frame(tmp_path):
@@ -141,7 +143,7 @@ def test_libero_observation_matches_a_stored_demonstration_frame(tmp_path):
         batch = policy_observation(env.reset(0), env, cams, append_object_state=True)  # episode 0: init state 0
     finally:
         env.close()
-    assert batch["observation.state"].shape == (1, 22)
+    assert batch["observation.state"].shape == (1, 28)
     assert torch.allclose(batch["observation.state"][0], stored["observation.state"], atol=1e-6)
     for key in cams:
         ours, theirs = batch[key][0].int(), torch.as_tensor(np.asarray(stored[key])).int()
@@ -177,8 +179,8 @@ def test_wilson_interval_and_tables(tmp_path):
 def test_libero_protocol_settling_max_steps_and_success(tmp_path):
     from vla_adapter.envs.libero import NUM_SETTLE_STEPS
 
-    # 8 + 14: trained with the privileged object state appended, so the evaluator appends it too
-    ckpt = _save(tmp_path, "lib", action_dim=7, state_dim=22)
+    # 8 + 20: trained with the privileged object state appended, so the evaluator appends it too
+    ckpt = _save(tmp_path, "lib", action_dim=7, state_dim=28)
     recs = evaluate(ckpt, "libero_object", [0], 1, steps=[1], out_dir=tmp_path / "o", resolution=32, max_steps=6,
                     video=True, progress=False)  # fmt: skip
     (rec,) = recs
@@ -191,7 +193,8 @@ def test_libero_protocol_settling_max_steps_and_success(tmp_path):
     frames, times = decode_video(rec["video"])
     assert frames.shape == (6, 32, 64, 3) and np.allclose(np.diff(times), 1 / 20)  # both cameras, every step, 20 Hz
 
-    # the appended state is the generator's: robot state, then target object and basket poses as it records them
+    # the appended state is the generator's: robot state, then target object and basket poses, then both
+    # positions relative to the hand (built here from the simulator's own observation)
     from vla_adapter.envs.libero import LiberoEnv
     from vla_adapter.envs.libero_expert import LiberoObjectExpert
 
@@ -199,11 +202,12 @@ def test_libero_protocol_settling_max_steps_and_success(tmp_path):
     obs = env.reset(0)
     expert.reset(env)
     o = env.raw_obs
-    recorded = np.concatenate([o[f"{expert.target}_pos"], o[f"{expert.target}_quat"], o[f"{expert.basket}_pos"],
-                               o[f"{expert.basket}_quat"]]).astype(np.float32)  # fmt: skip
+    obj, basket, eef = o[f"{expert.target}_pos"], o[f"{expert.basket}_pos"], o["robot0_eef_pos"]
+    recorded = np.concatenate([obj, o[f"{expert.target}_quat"], basket, o[f"{expert.basket}_quat"], obj - eef,
+                               basket - eef]).astype(np.float32)  # fmt: skip
     batch = policy_observation(obs, env, ["observation.images.image"], append_object_state=True)
     env.close()
-    assert batch["observation.state"].shape == (1, 22) and batch["observation.images.image"].shape == (1, 32, 32, 3)
+    assert batch["observation.state"].shape == (1, 28) and batch["observation.images.image"].shape == (1, 32, 32, 3)
     expected = np.concatenate([obs["observation.state"], recorded])
     assert torch.equal(batch["observation.state"][0], torch.from_numpy(expected))
 

@@ -30,7 +30,9 @@ def test_libero_object_generate_and_read_back(tmp_path):
     assert frame["task"] == "pick up the bbq sauce and place it in the basket"
     assert frame["observation.images.image"].shape == (32, 32, 3) == frame["observation.images.wrist_image"].shape
     assert frame["observation.state"].shape == (8,) and frame["action"].shape == (7,)
-    assert frame["observation.environment_state"].shape == (14,)
+    assert frame["observation.environment_state"].shape == (20,)
+    es, eef = np.asarray(frame["observation.environment_state"]), np.asarray(frame["observation.state"])[:3]
+    assert np.allclose(es[14:17], es[:3] - eef, atol=1e-6) and np.allclose(es[17:], es[7:10] - eef, atol=1e-6)
     assert set(np.unique(ds.action[:, 6])) == {-1.0, 1.0}  # the gripper closes and opens again
     assert ds.action[-1, 6] == -1.0  # the episode shows the release, not only the moment of success
     # upright after the 180 degree rotation: the floor (lighter) fills the bottom of the agent view

@@ -87,8 +87,8 @@ def test_each_recipe_runs_a_few_steps(script, datasets, tmp_path):
     policy = VLAPolicy.from_pretrained(tmp_path / "out" / "checkpoints" / "step-000003" / "policy")
     if script == "metaworld_flow_inn.py":
         assert (policy.config.action_dim, policy.config.state_dim) == (4, 39)
-    else:  # 8-d robot state + 14-d privileged object state (append_object_state in the debug preset)
-        assert (policy.config.action_dim, policy.config.state_dim) == (7, 22)
+    else:  # 8-d robot state + 20-d privileged object state (append_object_state in the debug preset)
+        assert (policy.config.action_dim, policy.config.state_dim) == (7, 28)
         assert "privileged object state appended" in out.stdout
         assert policy.config.action_values == {"6": [-1.0, 1.0]}  # the gripper command: predictions snap to it
         data = policy.training_data  # what the evaluator defaults to and warns against
@@ -225,7 +225,7 @@ def test_a_config_file_the_saved_resolved_config_and_vla_adapter_train(datasets,
     assert cli_main(["train", *common, "--config", str(tmp_path / "run.yaml"), "--output-dir", str(first)]) == 0
     resolved = json.loads((first / "recipe_config.json").read_text())
     assert resolved["train"]["batch_size"] == 3 and resolved["policy"]["image_size"] == 32
-    assert resolved["policy"]["state_dim"] == 22 and resolved["data"]["append_object_state"] is True  # as trained
+    assert resolved["policy"]["state_dim"] == 28 and resolved["data"]["append_object_state"] is True  # as trained
     # the saved file trains the same way again; the flags still apply on top
     second = tmp_path / "second"
     assert cli_main(["train", "--config", str(first / "recipe_config.json"), "--output-dir", str(second)]) == 0

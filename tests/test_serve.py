@@ -24,8 +24,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def served():
-    """A tiny LIBERO-shaped flow_inn policy (8-d robot state + 14-d object state) served on a free port."""
-    policy = make_policy("flow_inn", image_keys=LIBERO_CAMS, state_dim=22, action_dim=7).eval()
+    """A tiny LIBERO-shaped flow_inn policy (8-d robot state + 20-d object state) served on a free port."""
+    policy = make_policy("flow_inn", image_keys=LIBERO_CAMS, state_dim=28, action_dim=7).eval()
     server = PolicyServer(policy, host="127.0.0.1", port=0)
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
@@ -40,7 +40,7 @@ def _observation(rng) -> dict:
         "observation.images.image": rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
         "observation.images.wrist_image": rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
         "observation.state": rng.normal(size=8).astype(np.float32),
-        "observation.environment_state": rng.normal(size=14).astype(np.float32),
+        "observation.environment_state": rng.normal(size=20).astype(np.float32),
         "task": "pick up the ketchup and place it in the basket",
     }
 
@@ -58,7 +58,7 @@ def test_openpi_client_gets_metadata_and_the_policys_actions_in_both_key_convent
     client = websocket_client_policy.WebsocketClientPolicy(host="127.0.0.1", port=server.port)
     meta = client.get_server_metadata()
     assert (meta["head"], meta["num_steps"], meta["horizon"], meta["action_dim"], meta["state_dim"]) == (
-        "flow_inn", 1, policy.config.horizon, 7, 22)  # fmt: skip
+        "flow_inn", 1, policy.config.horizon, 7, 28)  # fmt: skip
     assert meta["image_keys"] == LIBERO_CAMS
 
     obs = _observation(np.random.default_rng(0))
@@ -93,7 +93,7 @@ def test_openpi_client_gets_metadata_and_the_policys_actions_in_both_key_convent
 @pytest.mark.parametrize(
     "change, message",
     [
-        ({"observation.environment_state": None}, "22 entries (robot state + observation.environment_state"),
+        ({"observation.environment_state": None}, "28 entries (robot state + observation.environment_state"),
         ({"observation.images.image": np.zeros((64, 64), np.uint8)}, "observation.images.image must be an (H, W, 3)"),
         ({"task": None}, "must be the instruction string"),
         ({"observation.state": np.full(8, np.nan, np.float32)}, "NaN"),
@@ -174,7 +174,7 @@ def test_the_evaluators_loop_runs_a_served_policy_as_it_runs_the_checkpoint(tmp_
 
 @pytest.mark.slow
 def test_serve_command_serves_a_checkpoint_and_stops_cleanly_on_sigterm(tmp_path):
-    ckpt = make_policy("groot", image_keys=LIBERO_CAMS, state_dim=22, action_dim=7).save_pretrained(tmp_path / "ck")
+    ckpt = make_policy("groot", image_keys=LIBERO_CAMS, state_dim=28, action_dim=7).save_pretrained(tmp_path / "ck")
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(
         [sys.executable, "-m", "vla_adapter.cli", "serve", "--checkpoint", str(ckpt), "--host", "127.0.0.1",

@@ -22,7 +22,7 @@ wrappers' images (same rotation/flip) at ``resolution`` (IMPORTANT: the *dataset
 ``PolicyConfig.image_size``, which the processor resizes to; a checkpoint the recipes trained records it in
 ``config.json``'s ``training_data`` and that is the default), and the robot state with the privileged
 ``observation.environment_state`` appended when the checkpoint was trained that way, which is read from its
-``state_dim`` (8 -> robot state only, 8 + 14 -> appended; Meta-World 39). Cameras are rendered only on the
+``state_dim`` (8 -> robot state only, 8 + 20 -> appended; Meta-World 39). Cameras are rendered only on the
 steps whose observation the policy reads (chunk boundaries), unless a video is recorded.
 
 Output: ``out_dir/episodes.jsonl``, one JSON line per episode (appended and fsynced line by line); a rerun
@@ -48,7 +48,6 @@ from vla_adapter.envs import parse_suite
 
 EPISODES_FILE = "episodes.jsonl"
 SETTINGS_FILE = "eval_settings.json"  # what every episode of an output folder shares: checkpoint digest, settings
-LIBERO_OBJECT_STATE_DIM = 14  # the generator's observation.environment_state: object pose (7) + basket pose (7)
 
 
 # ---------------------------------------------------------------- the shared observation transform
@@ -57,12 +56,14 @@ def state_layout(suite_kind: str, state_dim: int) -> bool:
     from vla_adapter.envs import libero, metaworld
 
     if suite_kind == "libero":
-        sizes = {libero.STATE_DIM: False, libero.STATE_DIM + LIBERO_OBJECT_STATE_DIM: True}
+        sizes = {libero.STATE_DIM: False, libero.STATE_DIM + len(libero.ENVIRONMENT_STATE_NAMES): True}
     else:
         sizes = {metaworld.STATE_DIM: False}
     if state_dim not in sizes:
+        old = suite_kind == "libero" and state_dim == libero.STATE_DIM + 14
         raise ValueError(
             f"checkpoint state_dim {state_dim} matches no {suite_kind} state layout (expected one of {sorted(sizes)})"
+            + ("; 8 + 14 is the object state before it gained hand-relative positions: retrain" if old else "")
         )
     return sizes[state_dim]
 

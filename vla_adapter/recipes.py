@@ -68,10 +68,11 @@ class DataConfig:
         name += render
         if self.noise:
             name += f"_n{self.noise:g}"
-        if cameras is not None and self.suite.startswith("libero"):
-            from vla_adapter.envs.libero import CAMERAS
+        if self.suite.startswith("libero"):
+            from vla_adapter.envs.libero import CAMERAS, ENVIRONMENT_STATE_NAMES
 
-            if list(cameras) != list(CAMERAS):  # the policy reads fewer cameras: only those are rendered
+            name += f"_s{len(ENVIRONMENT_STATE_NAMES)}"  # the object state's layout: data of another are not reused
+            if cameras is not None and list(cameras) != list(CAMERAS):  # fewer cameras: only those are rendered
                 name += "_c-" + "+".join(c.rsplit(".", 1)[-1] for c in cameras)
         return root / name
 

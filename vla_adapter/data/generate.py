@@ -7,12 +7,12 @@ LIBERO (``libero_object``): the scripted expert of ``envs/libero_expert.py`` fro
 cycled (attempt k of a task uses init state (seed + k) mod 50), after the 10 no-op settling steps; frames of the
 cameras asked for (default both) at ``resolution`` rotated 180 degrees (see ``envs/libero.py``), the 8-d state,
 the 7-d action, the instruction, and the privileged ``observation.environment_state`` (target object pos + xyzw
-quat, basket pos + quat: 14-d); with ``noise`` > 0 the executed motion is perturbed and the expert's own action
-recorded (DART-style, see ``rollout_libero``). Meta-World: attempt k of a task uses the MT1 benchmark's
-goal/object positions k mod 50 (drawn with ``seed``), the benchmark's expert (with ``noise``, DART-style as for
-LIBERO: the executed action perturbed, the expert's recorded), the 39-d observation as state, the 4-d action, the
-``corner`` camera when ``resolution`` > 0; an episode ends at the first ``info["success"]``. Only successful
-episodes are kept.
+quat, basket pos + quat, object - hand and basket - hand positions: 20-d, ``LiberoEnv.environment_state``);
+with ``noise`` > 0 the executed motion is perturbed and the expert's own action recorded (DART-style, see
+``rollout_libero``). Meta-World: attempt k of a task uses the MT1 benchmark's goal/object positions k mod 50
+(drawn with ``seed``), the benchmark's expert (with ``noise``, DART-style as for LIBERO: the executed action
+perturbed, the expert's recorded), the 39-d observation as state, the 4-d action, the ``corner`` camera when
+``resolution`` > 0; an episode ends at the first ``info["success"]``. Only successful episodes are kept.
 
 ``meta/normalization_stats.json`` gets the statistics of the whole dataset at the end of every run, and
 ``meta/generation.json`` holds per task: attempts, successes, the expert's success rate, kept episodes
@@ -56,7 +56,8 @@ def parse_suite(suite: str, tasks: list[int] | None) -> tuple[str, list]:
 
 def _libero_features(resolution: int, cameras: list[str]) -> dict:
     img = {"dtype": "image", "shape": [resolution, resolution, 3], "names": ["height", "width", "channel"]}
-    pose = ["x", "y", "z", "qx", "qy", "qz", "qw"]
+    from vla_adapter.envs.libero import ENVIRONMENT_STATE_NAMES
+
     return {
         **{key: dict(img) for key in cameras},
         "observation.state": {
@@ -66,7 +67,7 @@ def _libero_features(resolution: int, cameras: list[str]) -> dict:
         },
         "action": {"dtype": "float32", "shape": [7], "names": ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"]},
         "observation.environment_state": {
-            "dtype": "float32", "shape": [14], "names": [f"object_{n}" for n in pose] + [f"basket_{n}" for n in pose],
+            "dtype": "float32", "shape": [len(ENVIRONMENT_STATE_NAMES)], "names": ENVIRONMENT_STATE_NAMES,
         },
     }  # fmt: skip
 
@@ -98,16 +99,11 @@ def rollout_libero(
     rng = np.random.default_rng(noise_seed)
     obs = env.reset(init_index)
     expert.reset(env)
-    target, basket = expert.target, expert.basket
     frames, steps = [], 0
     while steps < env.max_steps and not expert.done:
         action = expert.act(env).astype(np.float32)
         if record:
-            o = env.raw_obs
-            env_state = np.concatenate(
-                [o[f"{target}_pos"], o[f"{target}_quat"], o[f"{basket}_pos"], o[f"{basket}_quat"]]
-            )
-            frames.append({**obs, "action": action, "observation.environment_state": env_state.astype(np.float32)})
+            frames.append({**obs, "action": action, "observation.environment_state": env.environment_state()})
         executed = action.copy()
         if noise:
             executed[:6] = np.clip(executed[:6] + rng.normal(0.0, noise, 6), -1.0, 1.0)

@@ -32,6 +32,13 @@ CONTROL_HZ = 20  # LIBERO's control_freq; the dataset fps
 # and feed exactly that orientation everywhere (rotate_180 below is the only place it happens).
 IMAGE_ROTATION_DEG = 180
 CAMERAS = {"observation.images.image": "agentview", "observation.images.wrist_image": "robot0_eye_in_hand"}
+_POSE = ["x", "y", "z", "qx", "qy", "qz", "qw"]
+# The privileged observation.environment_state (LiberoEnv.environment_state): the target object's and the basket's
+# world poses, then both positions relative to the hand.
+ENVIRONMENT_STATE_NAMES = (
+    [f"object_{n}" for n in _POSE] + [f"basket_{n}" for n in _POSE]
+    + [f"object_minus_eef_{n}" for n in "xyz"] + [f"basket_minus_eef_{n}" for n in "xyz"]
+)  # fmt: skip
 STATE_KEY, STATE_DIM, ACTION_DIM = "observation.state", 8, 7  # eef pos (3) + axis-angle (3) + gripper qpos (2)
 
 
@@ -232,12 +239,17 @@ class LiberoEnv:
         )
 
     def environment_state(self) -> np.ndarray:
-        """(14,) the generator's ``observation.environment_state``: target object pos + xyzw quat, then the
-        basket's, with the target and basket chosen as ``LiberoObjectExpert.reset`` chooses them."""
+        """(20,) ``observation.environment_state`` (``ENVIRONMENT_STATE_NAMES``), the one place it is built: target
+        object pos + xyzw quat, the basket's, then object - hand and basket - hand positions, with the target
+        and basket chosen as ``LiberoObjectExpert.reset`` chooses them. The relative positions repeat what the
+        poses and the robot state hold, in the frame a controller acts in: a two-layer MLP on the state,
+        evaluated on held-out starts, succeeded 36/50 without them and 46/50 with them."""
         inner, o = self.env.env, self.raw_obs
         target = inner.obj_of_interest[0]
         basket = next(n for n in inner.obj_of_interest[1:] if "basket" in n)
+        eef = o["robot0_eef_pos"]
         parts = [o[f"{target}_pos"], o[f"{target}_quat"], o[f"{basket}_pos"], o[f"{basket}_quat"]]
+        parts += [o[f"{target}_pos"] - eef, o[f"{basket}_pos"] - eef]
         return np.concatenate(parts).astype(np.float32)
 
     def close(self) -> None:
