@@ -43,6 +43,7 @@ def test_presets_and_overrides():
     cfg = preset("default", "groot")
     apply_override(cfg, "data.tasks", [0, 2])
     assert cfg.data.tasks == [0, 2] and "t0-2" in cfg.data.embedded_path().name
+    assert "_g1" in cfg.data.embedded_path(seed=1).name and "_g" not in cfg.data.embedded_path().name  # --seed 1
 
 
 @pytest.fixture(scope="module")

@@ -59,7 +59,10 @@ class DataConfig:
                 f"{self.episodes_per_task}, {self.resolution}"
             )
 
-    def embedded_path(self, cameras: list[str] | None = None) -> Path:
+    def embedded_path(self, cameras: list[str] | None = None, seed: int = 0) -> Path:
+        """The generated demonstrations' folder: every setting that changes them is in its name (``seed``: the
+        generator's, the policy seed, so ``--seed 1`` generates its own demonstrations instead of refusing the
+        seed-0 ones)."""
         root = Path(self.cache_dir)
         root = root if root.is_absolute() else PROJECT_ROOT / root
         tasks = "all" if self.tasks is None else "-".join(map(str, self.tasks))
@@ -68,6 +71,8 @@ class DataConfig:
         name += render
         if self.noise:
             name += f"_n{self.noise:g}"
+        if seed:
+            name += f"_g{seed}"
         if self.suite.startswith("libero"):
             from vla_adapter.envs.libero import CAMERAS, ENVIRONMENT_STATE_NAMES
 
@@ -326,7 +331,7 @@ def load_data(cfg: RecipeConfig):
             raise FileNotFoundError(f"dataset {root!r} not found (give a LeRobot dataset folder or a hub id)")
     else:
         cameras = pol.image_keys if data.suite.startswith("libero") else None  # render only what the policy reads
-        root = data.embedded_path(cameras)
+        root = data.embedded_path(cameras, pol.seed)
         with PartialState().main_process_first():
             generate(data.suite, data.episodes_per_task, root, tasks=data.tasks, resolution=data.resolution,
                      seed=pol.seed, fast_render=data.fast_render, progress=PartialState().is_main_process,
