@@ -1,6 +1,7 @@
 """The latency benchmark: every head at every requested step count, behind one backbone run per chunk."""
 
 import pytest
+from batches import SMALL
 
 from vla_adapter.bench import format_table, run_bench
 
@@ -8,15 +9,14 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_bench_reports_every_head_and_step_count():
-    small = {"pi": {"width": 32, "num_layers": 3}, "groot": {"width": 32, "num_blocks": 2},
-             "flow_inn": {"velocity": {"width": 32, "num_blocks": 2}, "inn_hidden": 32}}  # fmt: skip
-    result = run_bench(steps=(1, 4, 10), repeats=2, warmup=1, image_size=32, head_options=small)
+    """Every registered head, at every step count where steps matter (l1 decodes in one pass: timed once)."""
+    result = run_bench(steps=(1, 4, 10), repeats=2, warmup=1, image_size=32, head_options=SMALL)
     assert {(r["head"], r["num_steps"]) for r in result["rows"]} == {
         (h, n) for h in ("pi", "groot", "flow_inn") for n in (1, 4, 10)
-    }
+    } | {("l1", 1)}
     assert all(r["head_ms"] > 0 and 0 < r["head_share"] < 1 for r in result["rows"])
     assert all(abs(r["chunk_ms"] - r["head_ms"] - result["backbone_ms"]["median"]) < 1e-9 for r in result["rows"])
-    assert set(result["ratios"]) == {"flow_inn@1 / pi@10", "flow_inn@1 / groot@4"}
+    assert set(result["ratios"]) == {"flow_inn@1 / pi@10", "flow_inn@1 / groot@4", "flow_inn@1 / l1@1"}
     table = format_table(result)
     assert "| flow_inn | 1 (default) |" in table and "flow_inn@1 / pi@10" in table
 

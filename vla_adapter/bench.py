@@ -18,7 +18,6 @@ from pathlib import Path
 
 import torch
 
-DEFAULT_HEADS = ("pi", "groot", "flow_inn")
 INSTRUCTION = "pick up the alphabet soup and place it in the basket, then move the arm back to where it started"
 
 
@@ -42,7 +41,7 @@ def _p95(xs: list[float]) -> float:
 
 @torch.no_grad()
 def run_bench(
-    heads=DEFAULT_HEADS,
+    heads=None,
     steps=(1, 2, 4, 10),
     repeats: int = 20,
     warmup: int = 3,
@@ -53,10 +52,11 @@ def run_bench(
     head_options: dict | None = None,
     head_dtype: torch.dtype = torch.float32,
 ) -> dict:
-    """Returns {"backbone_ms": {...}, "rows": [{head, num_steps, head_ms, chunk_ms, p95 ..., head_share}], ...}."""
+    """Returns {"backbone_ms": {...}, "rows": [{head, num_steps, head_ms, chunk_ms, p95 ..., head_share}], ...}.
+    ``heads``: None = every registered head; one whose steps do not matter (l1) is timed at one step only."""
     from vla_adapter.backbones import build_tiny_qwen3_vl
     from vla_adapter.backbones.vlm import VLMBackbone
-    from vla_adapter.heads import make_head
+    from vla_adapter.heads import HEADS, make_head
 
     if backbone is None:
         model, processor = build_tiny_qwen3_vl(seed=0, image_size=image_size)
@@ -75,13 +75,13 @@ def run_bench(
     backbone_ms = _timed(lambda: backbone(inputs), repeats, warmup, sync)
     bb = statistics.median(backbone_ms)
     rows = []
-    for name in heads:
+    for name in sorted(HEADS) if heads is None else heads:
         head = make_head(
             name, action_dim=7, horizon=8, feature_dim=backbone.hidden_size, state_dim=8,
             num_taps=len(backbone.layers), **(head_options or {}).get(name, {}),
         ).to(device=device, dtype=head_dtype).eval()  # fmt: skip
         params = sum(p.numel() for p in head.parameters())
-        for n in steps:
+        for n in steps if head.steps_matter else [head.config.num_steps]:
             ms = _timed(lambda head=head, n=n: head.sample_actions(features, state, num_steps=n), repeats, warmup, sync)
             med = statistics.median(ms)
             rows.append({
@@ -100,11 +100,12 @@ def run_bench(
 
 
 def ratios(rows: list[dict]) -> dict:
-    """Chunk latency of flow_inn@1 against the others at their default steps (lower is faster)."""
+    """Chunk latency of flow_inn@1 against every other head at its default step count (lower is faster)."""
     at = {(r["head"], r["num_steps"]): r["chunk_ms"] for r in rows}
+    defaults = {r["head"]: r["default_steps"] for r in rows if r["head"] != "flow_inn"}
     out = {}
     if ("flow_inn", 1) in at:
-        for other, n in (("pi", 10), ("groot", 4)):
+        for other, n in defaults.items():
             if (other, n) in at:
                 out[f"flow_inn@1 / {other}@{n}"] = at[("flow_inn", 1)] / at[(other, n)]
     return out

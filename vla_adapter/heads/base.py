@@ -73,6 +73,7 @@ class ActionHead(nn.Module):
 
     config_class: ClassVar[type[HeadConfig]] = HeadConfig
     name: ClassVar[str] = ""
+    steps_matter: ClassVar[bool] = True  # False: one pass whatever num_steps is (l1); benchmarks time it once
 
     def __init__(self, config: HeadConfig):
         super().__init__()

@@ -56,6 +56,7 @@ class L1HeadConfig(HeadConfig):
 @register_head("l1")
 class L1Head(ActionHead):
     config_class = L1HeadConfig
+    steps_matter = False
 
     def __init__(self, config: L1HeadConfig):
         super().__init__(config)
