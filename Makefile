@@ -28,8 +28,8 @@ $(STAMP): pyproject.toml
 demo: install
 	$(VENV)/bin/accelerate launch recipes/libero_flow_inn.py $(ARGS)
 
-# The heads compared by inference steps: trains (or reuses outputs/eval_matrix) pi, groot and flow_inn on
-# Meta-World and libero_object, evaluates each at steps 1, 2, 4, 10 on held-out starts, writes eval/results/.
+# The heads compared by inference steps: trains (or reuses outputs/eval_matrix) pi, groot, flow_inn and l1 on
+# Meta-World and libero_object, evaluates each at steps 1, 2, 4, 10 (l1 once) on held-out starts, writes eval/results/.
 eval: install
 	$(VENV)/bin/vla-adapter eval-matrix --preset full $(ARGS)
 

@@ -1,5 +1,6 @@
 """make eval's matrix: the table writer and its comparisons, the plots, and a tiny end-to-end run that trains
-three real checkpoints, evaluates them in Meta-World in two worker processes, then reuses everything."""
+four real checkpoints, evaluates them in Meta-World (l1 at one step count only) in two worker processes, then
+reuses everything."""
 
 import dataclasses
 import json
@@ -7,7 +8,16 @@ import json
 import pytest
 
 from vla_adapter.evaluate import EPISODES_FILE
-from vla_adapter.matrix import MatrixConfig, SuiteSpec, compare, preset, run_matrix, write_results
+from vla_adapter.matrix import (
+    MatrixConfig,
+    SuiteSpec,
+    check_heads,
+    compare,
+    head_steps,
+    preset,
+    run_matrix,
+    write_results,
+)
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -24,14 +34,14 @@ def _records(head: str, num_steps: int, successes: int, n: int, ms: float) -> li
 def test_tables_comparisons_and_plots(tmp_path):
     cfg = MatrixConfig(suites=[SuiteSpec("mw", "metaworld", eval_suite="metaworld:reach-v3")], steps=(1, 10))
     table = {"flow_inn": [(1, 19, 5.0), (10, 19, 20.0)], "pi": [(1, 9, 4.0), (10, 1, 20.0), (2, 0, 8.0), (4, 20, 12.0)],
-             "groot": [(1, 12, 6.0), (10, 10, 30.0)]}  # fmt: skip
+             "groot": [(1, 12, 6.0), (10, 10, 30.0)], "l1": [(1, 15, 4.5)]}  # fmt: skip
     for head, cells in table.items():
         folder = tmp_path / "mw" / head
         folder.mkdir(parents=True)
         lines = [json.dumps(r) for n, k, ms in cells for r in _records(head, n, k, 20, ms)]
         (folder / EPISODES_FILE).write_text("\n".join(lines) + "\n")
     rows = write_results(cfg, tmp_path)
-    assert len(rows) == 8 and {r["suite"] for r in rows} == {"mw"}
+    assert len(rows) == 9 and {r["suite"] for r in rows} == {"mw"}
     md = (tmp_path / "summary.md").read_text()
     assert "| mw | flow_inn | 1 | 20 | 95.0% [" in md and "| 25% |" in md  # backbone share 1/4
     # flow_inn@1 19/20 vs pi@10 1/20: separated; the 4 groot@4 is absent (no row): no line for it
@@ -39,12 +49,18 @@ def test_tables_comparisons_and_plots(tmp_path):
     assert "latency per chunk 0.25x" in md
     assert "groot@4" not in md
     assert "pi@1 45% (9/20) vs pi@10 5% (1/20): higher" in md
-    assert "| mw task | pi@1 | pi@10 | groot@1 | groot@10 | flow_inn@1 | flow_inn@10 |" in md
-    assert "| reach-v3 | 9/20 | 1/20 | 12/20 | 10/20 | 19/20 | 19/20 |" in md
+    # l1 (one pass, its steps change nothing) against flow_inn@1, and no "l1@1 vs l1@1"
+    assert "flow_inn@1 95% (19/20) vs l1@1 75% (15/20): not distinguishable" in md and "- mw: l1@1" not in md
+    assert "| mw task | pi@1 | pi@10 | groot@1 | groot@10 | flow_inn@1 | flow_inn@10 | l1@1 |" in md
+    assert "| reach-v3 | 9/20 | 1/20 | 12/20 | 10/20 | 19/20 | 19/20 | 15/20 |" in md
     assert (tmp_path / "summary.csv").read_text().splitlines()[0].startswith("suite,head,num_steps")
     for name in ("success_vs_steps.png", "latency_vs_steps.png"):
         assert (tmp_path / name).read_bytes()[:8] == PNG_MAGIC
     assert "NOT measured by vla_adapter" in (tmp_path / "paper_tables.md").read_text()
+
+    # a subset run (make eval HEADS=l1) rewrites the summary with the other heads' results kept
+    subset = write_results(dataclasses.replace(cfg, heads=("l1",)), tmp_path)
+    assert len(subset) == 9 and "| reach-v3 | 15/20 | 9/20 | 1/20 |" in (tmp_path / "summary.md").read_text()
 
     rows = [{**r, "num_steps": 4} if r["head"] == "groot" and r["num_steps"] == 10 else r for r in rows]
     lines = compare(rows)
@@ -60,9 +76,16 @@ def test_tables_comparisons_and_plots(tmp_path):
 def test_presets_and_bad_preset():
     full, quick = preset("full"), preset("quick")
     assert [s.name for s in full.suites] == ["metaworld", "libero_object"] and full.steps == (1, 2, 4, 10)
-    assert quick.heads == ("pi", "groot", "flow_inn") and all(s.first_episode >= 10 for s in full.suites)
+    assert quick.heads == full.heads == ("pi", "groot", "flow_inn", "l1")
+    assert all(s.first_episode >= 10 for s in full.suites)
+    assert head_steps("pi", full.steps) == (1, 2, 4, 10) and head_steps("l1", full.steps) == (1,)
     with pytest.raises(ValueError, match="unknown eval-matrix preset 'ful'"):
         preset("ful")
+    assert check_heads(["l1", " pi"]) == ("l1", "pi")
+    with pytest.raises(ValueError, match="unknown head 'p1'"):
+        check_heads(["p1"])
+    with pytest.raises(ValueError, match="distinct"):
+        check_heads(["pi", "pi"])
 
 
 @pytest.mark.slow
@@ -79,7 +102,7 @@ def test_tiny_matrix_end_to_end_and_reuse(tmp_path, capsys, monkeypatch):
     out, runs = tmp_path / "results", "runs"
     rows = run_matrix(cfg, out, runs=runs, progress=False)
     assert sorted((r["head"], r["num_steps"]) for r in rows) == sorted(
-        (h, n) for h in ("pi", "groot", "flow_inn") for n in (1, 2)
+        [(h, n) for h in ("pi", "groot", "flow_inn") for n in (1, 2)] + [("l1", 1)]
     )
     assert all(r["episodes"] == 1 and r["errors"] == 0 and r["latency_ms_mean"] > 0 for r in rows)
     assert all(0 < r["backbone_share"] < 1 for r in rows)
@@ -87,7 +110,7 @@ def test_tiny_matrix_end_to_end_and_reuse(tmp_path, capsys, monkeypatch):
     assert [r["episode"] for r in recs] == [3, 3] and all(r["env_steps"] == 6 for r in recs)
     assert not recs[0]["checkpoint"].startswith("/")  # inside the working folder: recorded relative
     manifest = json.loads((out / "matrix.json").read_text())
-    assert set(manifest["jobs"]) == {"mw/pi", "mw/groot", "mw/flow_inn"} and manifest["wall_s"]["total"] > 0
+    assert set(manifest["jobs"]) == {"mw/pi", "mw/groot", "mw/flow_inn", "mw/l1"} and manifest["wall_s"]["total"] > 0
     assert (out / "logs" / "train_mw_groot.log").read_text().count("final loss") == 1
     assert (out / "success_vs_steps.png").read_bytes()[:8] == PNG_MAGIC
 

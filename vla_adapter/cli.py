@@ -128,7 +128,7 @@ def _eval_run(args, tasks, steps) -> int:
 
 
 def _eval_matrix(args) -> int:
-    from vla_adapter.matrix import preset, run_matrix
+    from vla_adapter.matrix import check_heads, preset, run_matrix
 
     try:
         cfg = preset(args.preset)
@@ -136,6 +136,8 @@ def _eval_matrix(args) -> int:
             if args.workers < 1:
                 raise ValueError(f"--workers must be >= 1, got {args.workers}")
             cfg.workers = args.workers
+        if args.heads:
+            cfg.heads = check_heads(args.heads.split(","))
         out = args.out or ("eval/results" if args.preset == "full" else f"eval/results/{args.preset}")
         runs = args.runs or ("outputs/eval_matrix" if args.preset == "full" else f"outputs/eval_matrix_{args.preset}")
         run_matrix(cfg, out, runs=runs)
@@ -259,6 +261,7 @@ def main(argv: list[str] | None = None) -> int:
         "outputs/eval_matrix, quick: outputs/eval_matrix_quick)",
     )
     p.add_argument("--workers", type=int, default=None, help="jobs at once, one thread each (default 2)")
+    p.add_argument("--heads", default=None, help="comma-separated heads to train and evaluate (default: all)")
     p.set_defaults(func=_eval_matrix)
     p = sub.add_parser("bench", help="per-chunk latency of each head at each step count behind one backbone")
     p.add_argument("--steps", default="1,2,4,10", help="comma-separated step counts")

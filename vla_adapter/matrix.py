@@ -4,9 +4,9 @@
     vla-adapter eval-matrix --preset quick    # make eval-quick: a small Meta-World matrix (not re-timed at 1000 steps)
 
 For each suite of the preset: generate (or reuse) the scripted demonstrations, train (or reuse, or resume)
-one checkpoint per head with the suite's recipe preset, evaluate each checkpoint at every step count on
-held-out starts (init states / positions from ``first_episode`` on, past those the demonstrations used),
-then write into ``--out``:
+one checkpoint per head with the suite's recipe preset, evaluate each checkpoint at every step count (a head
+whose steps change nothing, l1, at its one) on held-out starts (init states / positions from
+``first_episode`` on, past those the demonstrations used), then write into ``--out``:
 
 - ``summary.md`` / ``summary.csv``: success with its 95% Wilson interval, latency per chunk, backbone share,
   per (suite, head, steps), and what the intervals allow one to say (the comparisons the paper makes);
@@ -36,9 +36,14 @@ from pathlib import Path
 from vla_adapter import files
 from vla_adapter.recipes import METAWORLD_TASKS
 
-HEADS = ("pi", "groot", "flow_inn")
-# The step counts each head is usually run at (the paper's comparison): flow_inn at 1 against these.
-REFERENCE_STEPS = {"pi": 10, "groot": 4}
+HEADS = ("pi", "groot", "flow_inn", "l1")  # the tables' order; every registered head is in the matrix
+
+
+def registered_heads() -> tuple:
+    """Every registered head: those of ``HEADS`` in its order, then any other (a user's) by name."""
+    from vla_adapter.heads import HEADS as REGISTERED
+
+    return tuple(h for h in HEADS if h in REGISTERED) + tuple(sorted(set(REGISTERED) - set(HEADS)))
 PAPER_TABLES = Path(__file__).resolve().parent / "paper_tables.md"
 
 
@@ -59,7 +64,7 @@ class SuiteSpec:
 @dataclass
 class MatrixConfig:
     suites: list[SuiteSpec]
-    heads: tuple = HEADS
+    heads: tuple = field(default_factory=registered_heads)
     steps: tuple = (1, 2, 4, 10)
     workers: int = 2
     seed: int = 0
@@ -87,6 +92,40 @@ def preset(name: str) -> MatrixConfig:
             ]
         )  # fmt: skip
     raise ValueError(f"unknown eval-matrix preset {name!r}; presets: full, quick")
+
+
+def head_steps(head: str, steps: tuple) -> tuple:
+    """The step counts ``head`` is evaluated at: all of ``steps``, or only its default where steps change
+    nothing (l1 decodes its chunk in one pass)."""
+    from vla_adapter.heads import HEADS as REGISTERED
+
+    cls = REGISTERED.get(head)
+    return tuple(steps) if cls is None or cls.steps_matter else (default_steps(head),)
+
+
+def check_heads(heads: list[str]) -> tuple:
+    """Registered head names, in the order given; one-line error for an unknown or repeated one."""
+    from vla_adapter.heads import HEADS as REGISTERED
+    from vla_adapter.heads import head_config
+
+    heads = [h.strip() for h in heads if h.strip()]
+    if not heads or len(set(heads)) != len(heads):
+        raise ValueError(f"--heads wants distinct registered head names, got {','.join(heads)!r}")
+    for h in heads:
+        if h not in REGISTERED:
+            head_config(h)  # raises the registry's one-line error (unknown head, the known ones)
+    return tuple(heads)
+
+
+def default_steps(head: str) -> int | None:
+    """The step count a head runs at unless told otherwise (its config's ``num_steps``: pi 10, groot 4, ...);
+    None for a name not registered in this process."""
+    from vla_adapter.heads import HEADS as REGISTERED
+
+    if head not in REGISTERED:
+        return None
+    fields = {f.name: f.default for f in dataclasses.fields(REGISTERED[head].config_class)}
+    return int(fields["num_steps"])
 
 
 # ---------------------------------------------------------------- jobs (each in its own worker process)
@@ -219,7 +258,8 @@ def run_matrix(cfg: MatrixConfig, out: str | Path, runs: str | Path = "outputs/e
                         fut = pool.submit(train_job, s, h, str(runs), cfg.seed, log)
                     else:
                         ckpt = results[(s.name, h)]["checkpoint"]
-                        fut = pool.submit(eval_job, s, h, ckpt, tuple(cfg.steps), cfg.seed, str(out / s.name / h), log)
+                        steps = head_steps(h, cfg.steps)
+                        fut = pool.submit(eval_job, s, h, ckpt, steps, cfg.seed, str(out / s.name / h), log)
                     pending[fut] = job
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in done:
@@ -254,24 +294,38 @@ def run_matrix(cfg: MatrixConfig, out: str | Path, runs: str | Path = "outputs/e
     return rows
 
 
+def reported_heads(cfg: MatrixConfig, out: Path) -> tuple:
+    """The heads the summary covers: the config's, then any other with episodes already in ``out`` (so
+    ``--heads l1`` updates l1's cells and keeps the rest of the table)."""
+    from vla_adapter.evaluate import EPISODES_FILE
+
+    found = {p.parent.name for s in cfg.suites for p in (out / s.name).glob(f"*/{EPISODES_FILE}")}
+    extra = [h for h in HEADS if h in found] + sorted(found - set(HEADS))
+    return tuple(cfg.heads) + tuple(h for h in extra if h not in cfg.heads)
+
+
 def collect_rows(cfg: MatrixConfig, out: Path) -> list[dict]:
     from vla_adapter.evaluate import summarize
 
     rows = []
     for s in cfg.suites:
-        for h in cfg.heads:
+        for h in reported_heads(cfg, out):
             for r in summarize(out / s.name / h):
                 rows.append({**r, "suite": s.name})
     return rows
 
 
 def compare(rows: list[dict]) -> list[str]:
-    """The paper's comparisons, in words: flow_inn at 1 step against pi at 10 and groot at 4 (and each head
-    at 1 step against itself at its reference count), saying whether the 95% intervals separate them."""
+    """The paper's comparisons, in words: flow_inn at 1 step against every other head at its default step
+    count (pi 10, groot 4, l1 1), and each head whose steps matter at 1 step against itself at its default,
+    saying whether the 95% intervals separate them."""
     by = {(r["suite"], r["head"], r["num_steps"]): r for r in rows}
     lines = []
-    pairs = [(("flow_inn", 1), (h, n)) for h, n in REFERENCE_STEPS.items()]
-    pairs += [((h, 1), (h, n)) for h, n in REFERENCE_STEPS.items()]
+    present = {r["head"] for r in rows}
+    others = [h for h in HEADS if h in present and h != "flow_inn"] + sorted(present - set(HEADS))
+    reference = {h: n for h in others if (n := default_steps(h)) is not None}
+    pairs = [(("flow_inn", 1), (h, n)) for h, n in reference.items()]
+    pairs += [((h, 1), (h, n)) for h, n in reference.items() if n != 1]
     for suite in sorted({r["suite"] for r in rows}):
         for (ha, na), (hb, nb) in pairs:
             a, b = by.get((suite, ha, na)), by.get((suite, hb, nb))
@@ -320,7 +374,7 @@ def write_results(cfg: MatrixConfig, out: Path) -> list[dict]:
     md.write_text(body)
     shutil.copyfile(PAPER_TABLES, out / "paper_tables.md")
     if rows:
-        plot(rows, out, cfg.heads)
+        plot(rows, out, reported_heads(cfg, out))
     return rows
 
 
@@ -332,12 +386,13 @@ def per_task(cfg: MatrixConfig, out: Path) -> str:
     parts = []
     for s in cfg.suites:
         cells: dict[tuple, list[bool]] = {}
-        for h in cfg.heads:
+        heads = reported_heads(cfg, out)
+        for h in heads:
             for r in read_episodes(out / s.name / h):
                 cells.setdefault((str(r["task"]), f"{h}@{r['num_steps']}"), []).append(bool(r["success"]))
         if not cells:
             continue
-        cols = [f"{h}@{n}" for h in cfg.heads for n in cfg.steps]
+        cols = [f"{h}@{n}" for h in heads for n in head_steps(h, cfg.steps)]
         tasks = sorted({t for t, _ in cells}, key=lambda t: (len(t), t))
         lines = [f"| {s.name} task | " + " | ".join(cols) + " |", "|---|" + "---:|" * len(cols)]
         for t in tasks:
@@ -349,7 +404,7 @@ def per_task(cfg: MatrixConfig, out: Path) -> str:
 
 def plot(rows: list[dict], out: Path, heads: tuple = HEADS) -> list[Path]:
     """success_vs_steps.png (with the 95% intervals) and latency_vs_steps.png, one panel per suite, a line per
-    head of ``heads`` (the matrix config's)."""
+    head of ``heads`` (the matrix config's); a head evaluated at one step count only is a dashed level."""
     from vla_adapter.envs import rendering_defaults
 
     rendering_defaults()  # MPLCONFIGDIR inside the project
@@ -375,10 +430,12 @@ def plot(rows: list[dict], out: Path, heads: tuple = HEADS) -> list[Path]:
                 y = [r[key] for r in rs]
                 if key == "success_rate":
                     err = [[r[key] - r["ci95_low"] for r in rs], [r["ci95_high"] - r[key] for r in rs]]
-                    ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=head)
+                    color = ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=head)[0].get_color()
                     ax.set_ylim(-0.05, 1.05)
                 else:
-                    ax.plot(x, y, marker="o", label=head)
+                    color = ax.plot(x, y, marker="o", label=head)[0].get_color()
+                if len(rs) == 1:  # a one-pass head (l1): the same at any step count, drawn across
+                    ax.axhline(y[0], color=color, linestyle="--", linewidth=0.8)
             ax.set_xscale("log")
             ax.set_xticks([1, 2, 4, 10], labels=["1", "2", "4", "10"])
             ax.set_xlabel("inference steps")

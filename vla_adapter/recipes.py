@@ -43,8 +43,8 @@ class DataConfig:
     resolution: int = 64  # embedded default: camera images are resolution² (Meta-World: 0 = no camera)
     fast_render: bool = True  # embedded default: render without MSAA/shadows/reflections (~2x faster, pixels differ
     # slightly; the evaluator must render the same way)
-    noise: float = 0.0  # embedded default: std of noise on the expert's actions (LIBERO: on the executed motion only,
-    # the expert's own action is recorded, DART-style; Meta-World: recorded as executed)
+    noise: float = 0.0  # embedded default: std of noise on the executed actions (LIBERO: on the motion only); the
+    # expert's own action is recorded, DART-style, so the data show how to recover from drift
     cache_dir: str = ".cache/datasets"  # embedded default: where generated data live (relative = the project's)
     # append the privileged object state to observation.state (see README): True, False, or None = where the
     # data have it (the embedded default's generated data do; a published dataset does not: trained without)
