@@ -133,11 +133,17 @@ def _preset_debug(head: str) -> RecipeConfig:
 
 def _preset_metaworld(head: str) -> RecipeConfig:
     """Meta-World with the benchmark's experts (39-d state with the goal, 4-d action, the corner camera), trained
-    as the embedded default is: frozen tiny backbone with cached features, the small CPU heads, EMA weights."""
+    as the embedded default is: frozen tiny backbone with cached features, the small CPU heads, EMA weights.
+
+    Measured with pi@10 on 52 held-out episodes (13 per task, positions 25-37): 15 clean demos per task and
+    8-action chunks 44/52 (reach 9/13: the hand drifts past the goal, a state no clean demo shows, and stays);
+    DART noise 0.2 on the executed actions 45/52 (reach 13/13); with 20 demos per task 47/52; and executing 4 of
+    each 8-action chunk before re-planning 50/52 (push 11/13)."""
     cfg = _preset_default(head)
-    cfg.policy = dataclasses.replace(cfg.policy, action_dim=4, state_dim=39)
+    cfg.policy = dataclasses.replace(cfg.policy, action_dim=4, state_dim=39, n_action_steps=4)
     cfg.train = dataclasses.replace(cfg.train, output_dir=f"outputs/metaworld_{head}")
-    cfg.data = DataConfig(suite="metaworld:" + ",".join(METAWORLD_TASKS), episodes_per_task=15, resolution=64)
+    cfg.data = DataConfig(suite="metaworld:" + ",".join(METAWORLD_TASKS), episodes_per_task=20, resolution=64,
+                          noise=0.2)  # fmt: skip
     return cfg
 
 
