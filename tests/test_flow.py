@@ -8,7 +8,6 @@ from vla_adapter.heads.flow import (
     interpolate,
     masked_mse,
     one_step_estimate,
-    openpi_to_ours,
     sample_time,
     velocity_target,
 )
@@ -42,7 +41,7 @@ def test_openpi_convention_converts_at_the_boundary():
     # openpi: x_t = t * noise + (1 - t) * actions, velocity noise - actions.
     noise, actions, t_pi = torch.randn(5, 2), torch.randn(5, 2), torch.rand(5)
     x_t_openpi = t_pi[:, None] * noise + (1 - t_pi[:, None]) * actions
-    assert torch.allclose(interpolate(noise, actions, openpi_to_ours(t_pi)), x_t_openpi, atol=1e-6)
+    assert torch.allclose(interpolate(noise, actions, 1 - t_pi), x_t_openpi, atol=1e-6)  # our t = 1 - openpi's
 
 
 def test_time_schedules_range_and_bias():

@@ -7,7 +7,7 @@ import pytest
 
 from vla_adapter.data import ChunkedDataset, LeRobotDataset, collate, compute_stats, load_stats
 from vla_adapter.data.generate import generate
-from vla_adapter.envs.metaworld import MetaWorldEnv, instruction
+from vla_adapter.envs.metaworld import FPS, MetaWorldEnv, instruction
 
 
 def test_metaworld_generate_read_back_and_resume(tmp_path):
@@ -28,6 +28,7 @@ def test_metaworld_generate_read_back_and_resume(tmp_path):
     env = MetaWorldEnv("push-v3", seed=0)
     env.reset(0)
     assert np.allclose(ds.action[0], env.expert_action())
+    assert env.fps == FPS == ds.fps  # the dataset's rate is the env's
     env.close()
     meta = json.loads((out / "meta/generation.json").read_text())
     rec = meta["tasks"]["push-v3"]

@@ -17,7 +17,7 @@ import train_tiny  # noqa: E402
 
 from vla_adapter import VLAPolicy  # noqa: E402
 from vla_adapter import checkpoint as ckpt  # noqa: E402
-from vla_adapter.train import TrainingError  # noqa: E402
+from vla_adapter.train import NonFiniteLoss, TrainingError  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = str(Path(__file__).parent / "train_tiny.py")
@@ -93,7 +93,7 @@ def test_gradient_accumulation_matches_a_bigger_batch(tmp_path):
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
-    with pytest.raises(TrainingError, match=r"non-finite loss .* at step \d+; stopped without saving"):
+    with pytest.raises(NonFiniteLoss, match=r"non-finite loss .* at step \d+; stopped without saving"):
         train_tiny.run(str(tmp_path), {"max_steps": 8, "save_every": 1}, poison=5, finetune="frozen")
     for step_dir in (tmp_path / "checkpoints").iterdir():
         assert step_dir.name.startswith("step-")  # no half-written folder

@@ -7,6 +7,9 @@ import argparse
 import dataclasses
 import sys
 
+# Bad input of any command (settings, paths, a port in use, a missing optional package): one line, exit status 2.
+USER_ERRORS = (ValueError, KeyError, OSError, ImportError)
+
 
 def _heads(args) -> int:
     from vla_adapter.heads import HEADS
@@ -30,22 +33,12 @@ def _heads(args) -> int:
 def _generate(args) -> int:
     from vla_adapter.data.generate import generate
 
-    tasks = None
-    if args.tasks:
-        try:
-            tasks = [int(t) for t in args.tasks.split(",") if t.strip()]
-        except ValueError:
-            print(f"error: --tasks must be comma-separated integers, got {args.tasks!r}", file=sys.stderr)
-            return 2
-    try:
-        gen = generate(
-            args.suite, args.episodes_per_task, args.out, tasks=tasks, resolution=args.resolution, seed=args.seed,
-            noise=args.noise, max_attempts=args.max_attempts, fast_render=args.fast_render,
-            cameras=[f"observation.images.{c}" for c in args.cameras.split(",") if c] if args.cameras else None,
-        )  # fmt: skip
-    except (ValueError, KeyError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    tasks = _int_list(args.tasks, "--tasks")
+    gen = generate(
+        args.suite, args.episodes_per_task, args.out, tasks=tasks, resolution=args.resolution, seed=args.seed,
+        noise=args.noise, max_attempts=args.max_attempts, fast_render=args.fast_render,
+        cameras=[f"observation.images.{c}" for c in args.cameras.split(",") if c] if args.cameras else None,
+    )  # fmt: skip
     for task, rec in gen["tasks"].items():
         print(
             f"task {task}: expert success {rec['successes']}/{rec['attempts']}, kept {rec.get('kept_episodes', 0)} "
@@ -72,31 +65,27 @@ def _render(args) -> bool | None:
 def _eval(args) -> int:
     from pathlib import Path
 
-    try:
-        tasks, steps = _int_list(args.tasks, "--tasks"), _int_list(args.steps, "--steps")
-        if (args.checkpoint is None) == (args.policy_server is None):
-            raise ValueError("give one of --checkpoint and --policy-server")
-        if args.checkpoint is not None and not Path(args.checkpoint).is_dir():
-            from vla_adapter.hub import looks_like_hub_id
+    tasks, steps = _int_list(args.tasks, "--tasks"), _int_list(args.steps, "--steps")
+    if (args.checkpoint is None) == (args.policy_server is None):
+        raise ValueError("give one of --checkpoint and --policy-server")
+    if args.checkpoint is not None and not Path(args.checkpoint).is_dir():
+        from vla_adapter.hub import looks_like_hub_id
 
-            if not looks_like_hub_id(args.checkpoint):
-                raise FileNotFoundError(f"checkpoint directory {args.checkpoint!r} does not exist")
-        from vla_adapter.evaluate import evaluate, parse_eval_suite, summarize, write_tables
-        from vla_adapter.learning_curve import run_checkpoints
+        if not looks_like_hub_id(args.checkpoint):
+            raise FileNotFoundError(f"checkpoint directory {args.checkpoint!r} does not exist")
+    from vla_adapter.evaluate import evaluate, parse_eval_suite, summarize, write_tables
+    from vla_adapter.learning_curve import run_checkpoints
 
-        parse_eval_suite(args.suite, tasks)  # unknown suite / task: before the policy loads
-        run = args.policy_server is None and Path(args.checkpoint).is_dir()
-        if run and not (Path(args.checkpoint) / "config.json").is_file() and run_checkpoints(args.checkpoint):
-            return _eval_run(args, tasks, steps)
-        evaluate(
-            args.checkpoint, args.suite, tasks, args.episodes_per_task, steps=steps or [], out_dir=args.out,
-            seed=args.seed, video=args.video, fast_render=_render(args), resolution=args.resolution,
-            max_steps=args.max_steps, device=args.device, first_episode=args.first_episode,
-            trust_remote_code=args.trust_remote_code, policy_server=args.policy_server,
-        )  # fmt: skip
-    except (ValueError, KeyError, FileNotFoundError, ConnectionError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    parse_eval_suite(args.suite, tasks)  # unknown suite / task: before the policy loads
+    run = args.policy_server is None and Path(args.checkpoint).is_dir()
+    if run and not (Path(args.checkpoint) / "config.json").is_file() and run_checkpoints(args.checkpoint):
+        return _eval_run(args, tasks, steps)
+    evaluate(
+        args.checkpoint, args.suite, tasks, args.episodes_per_task, steps=steps or [], out_dir=args.out,
+        seed=args.seed, video=args.video, fast_render=_render(args), resolution=args.resolution,
+        max_steps=args.max_steps, device=args.device, first_episode=args.first_episode,
+        trust_remote_code=args.trust_remote_code, policy_server=args.policy_server,
+    )  # fmt: skip
     rows = summarize(args.out)
     md, csv_path = write_tables(rows, args.out)
     print(md.read_text(), end="")
@@ -130,32 +119,24 @@ def _eval_run(args, tasks, steps) -> int:
 def _eval_matrix(args) -> int:
     from vla_adapter.matrix import check_heads, preset, run_matrix
 
-    try:
-        cfg = preset(args.preset)
-        if args.workers is not None:
-            if args.workers < 1:
-                raise ValueError(f"--workers must be >= 1, got {args.workers}")
-            cfg.workers = args.workers
-        if args.heads:
-            cfg.heads = check_heads(args.heads.split(","))
-        out = args.out or ("eval/results" if args.preset == "full" else f"eval/results/{args.preset}")
-        runs = args.runs or ("outputs/eval_matrix" if args.preset == "full" else f"outputs/eval_matrix_{args.preset}")
-        run_matrix(cfg, out, runs=runs)
-    except (ValueError, KeyError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    cfg = preset(args.preset)
+    if args.workers is not None:
+        if args.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {args.workers}")
+        cfg.workers = args.workers
+    if args.heads:
+        cfg.heads = check_heads(args.heads.split(","))
+    out = args.out or ("eval/results" if args.preset == "full" else f"eval/results/{args.preset}")
+    runs = args.runs or ("outputs/eval_matrix" if args.preset == "full" else f"outputs/eval_matrix_{args.preset}")
+    run_matrix(cfg, out, runs=runs)
     return 0
 
 
 def _serve(args) -> int:
     from vla_adapter.serve import serve
 
-    try:
-        serve(args.checkpoint, host=args.host, port=args.port, num_steps=args.num_steps, device=args.device,
-              trust_remote_code=args.trust_remote_code, ready=lambda line: print(line, flush=True))  # fmt: skip
-    except (ValueError, OSError, ImportError) as e:  # OSError: a bad checkpoint path, a port in use
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    serve(args.checkpoint, host=args.host, port=args.port, num_steps=args.num_steps, device=args.device,
+          trust_remote_code=args.trust_remote_code, ready=lambda line: print(line, flush=True))  # fmt: skip
     return 0
 
 
@@ -273,7 +254,12 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=_bench)
     sub.add_parser("version", help="print the package version").set_defaults(func=_version)
     args = parser.parse_args(argv)
-    return args.func(args)
+    try:
+        return args.func(args)
+    except USER_ERRORS as e:
+        message = e.args[0] if isinstance(e, KeyError) and e.args else e  # KeyError's str() adds quotes
+        print(f"error: {message}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """Closed-loop evaluation of a checkpoint in LIBERO or Meta-World, at several inference step counts.
 
-    evaluate("outputs/default_flow_inn/final", "libero_object", tasks=[0, 1], episodes_per_task=10,
-             steps=[1, 2, 4, 10], out_dir="eval/flow_inn")
+    evaluate("outputs/libero_flow_inn/checkpoints/step-003000/policy", "libero_object", tasks=[0, 1],
+             episodes_per_task=10, steps=[1, 2, 4, 10], out_dir="eval/flow_inn")
     rows = summarize("eval/flow_inn"); write_tables(rows, "eval/flow_inn")
 
 Protocol (the constants live in ``envs/libero.py`` and ``envs/metaworld.py``):

@@ -44,6 +44,8 @@ def registered_heads() -> tuple:
     from vla_adapter.heads import HEADS as REGISTERED
 
     return tuple(h for h in HEADS if h in REGISTERED) + tuple(sorted(set(REGISTERED) - set(HEADS)))
+
+
 PAPER_TABLES = Path(__file__).resolve().parent / "paper_tables.md"
 
 

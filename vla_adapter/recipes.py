@@ -26,7 +26,7 @@ from pathlib import Path
 
 from vla_adapter import files
 from vla_adapter.config import PolicyConfig, coerce
-from vla_adapter.train import TrainConfig, TrainingError
+from vla_adapter.train import NonFiniteLoss, TrainConfig, TrainingError
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 OBJECT_STATE = "observation.environment_state"  # the privileged object state the scripted generator records
@@ -449,5 +449,5 @@ def main(head: str, argv: list[str] | None = None, description: str = "") -> int
     except (ValueError, FileNotFoundError, KeyError, TrainingError) as e:
         message = e.args[0] if isinstance(e, KeyError) and e.args else e  # KeyError's str() adds quotes
         print(f"error: {message}", file=sys.stderr)
-        return 1 if isinstance(e, TrainingError) and "non-finite" in str(e) else 2
+        return 1 if isinstance(e, NonFiniteLoss) else 2
     return 0

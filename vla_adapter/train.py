@@ -10,6 +10,7 @@ processes or accumulation steps, and a resumed run continues exactly where the c
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -84,6 +85,10 @@ class TrainConfig:
 
 class TrainingError(RuntimeError):
     """A run that cannot start or must stop; the message is one line for the user."""
+
+
+class NonFiniteLoss(TrainingError):
+    """The loss went NaN/inf: the run stopped without saving (a failed run, exit status 1, not a bad set-up)."""
 
 
 class FolderInUseError(TrainingError, ValueError):
@@ -439,13 +444,13 @@ def train(policy: VLAPolicy, dataset, cfg: TrainConfig, collate_fn, *, accelerat
                 unwrapped.head, micro_positions(step, micro, cfg, rank, world), cfg.seed, accelerator.device
             )
             sync = micro == cfg.grad_accum - 1
-            with accelerator.no_sync(model) if not sync else _null(), accelerator.autocast():
+            with accelerator.no_sync(model) if not sync else contextlib.nullcontext(), accelerator.autocast():
                 out = model(batch, noise=noise, time=t)
                 loss = out["loss"]
                 # every rank learns if any rank's loss is bad ("sum": accelerate's reduce knows sum, mean, max)
                 bad = accelerator.reduce((~torch.isfinite(loss.detach())).float().reshape(1), "sum")
                 if bad.item() > 0:
-                    raise TrainingError(
+                    raise NonFiniteLoss(
                         f"non-finite loss ({loss.item()}) at step {step}; stopped without saving. "
                         f"Last good checkpoint: {latest if latest else 'none'}"
                     )
@@ -538,14 +543,6 @@ def plot_loss(logs: Path) -> Path | None:
     fig.savefig(out, dpi=100)
     plt.close(fig)
     return out
-
-
-class _null:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
 
 
 class _swapped:

@@ -89,7 +89,7 @@ def _stack(frames: list[dict]) -> dict[str, np.ndarray]:
 
 
 def rollout_libero(
-    env, expert, init_index: int, record: bool = True, noise: float = 0.0, noise_seed: int = 0
+    env, expert, init_index: int, noise: float = 0.0, noise_seed: int = 0
 ) -> tuple[dict | None, bool, int]:
     """One expert episode: (frames or None, success, steps).
 
@@ -102,18 +102,17 @@ def rollout_libero(
     frames, steps = [], 0
     while steps < env.max_steps and not expert.done:
         action = expert.act(env).astype(np.float32)
-        if record:
-            frames.append({**obs, "action": action, "observation.environment_state": env.environment_state()})
+        frames.append({**obs, "action": action, "observation.environment_state": env.environment_state()})
         executed = action.copy()
         if noise:
             executed[:6] = np.clip(executed[:6] + rng.normal(0.0, noise, 6), -1.0, 1.0)
         obs, _, _, _ = env.step(executed)
         steps += 1
     success = bool(env.env.env._check_success())  # the benchmark's check, in the final state (after release)
-    return (_stack(frames) if record and frames else None), success, steps
+    return (_stack(frames) if frames else None), success, steps
 
 
-def rollout_metaworld(env, episode: int, noise: float, noise_seed: int = 0, record: bool = True):
+def rollout_metaworld(env, episode: int, noise: float, noise_seed: int = 0):
     """One expert episode on the benchmark's positions ``episode`` (mod 50): (frames or None, success, steps).
 
     ``noise`` > 0 (DART-style, as LIBERO): the executed action gets Gaussian noise of that std (clipped to
@@ -129,11 +128,10 @@ def rollout_metaworld(env, episode: int, noise: float, noise_seed: int = 0, reco
         executed = action
         if noise:
             executed = np.clip(action + rng.normal(0.0, noise, action.shape), -1.0, 1.0).astype(np.float32)
-        if record:
-            frames.append({**obs, "action": action})
+        frames.append({**obs, "action": action})
         obs, _, success, _ = env.step(executed)
         steps += 1
-    return (_stack(frames) if record and frames else None), success, steps
+    return (_stack(frames) if frames else None), success, steps
 
 
 def _libero_attempts(
@@ -223,7 +221,9 @@ def generate(
         cameras = check_cameras(cameras)
         fps, features, robot = CONTROL_HZ, _libero_features(resolution, cameras), "panda"
     else:
-        fps, features, robot = 80, _metaworld_features(resolution), "sawyer"  # Meta-World dt = 0.0125 s
+        from vla_adapter.envs.metaworld import FPS
+
+        fps, features, robot = FPS, _metaworld_features(resolution), "sawyer"
     gen_path = out / GENERATION_FILE
     gen = files.read_json(gen_path) if gen_path.is_file() else {}
     args = {"suite": suite, "resolution": resolution, "seed": seed, "noise": noise}

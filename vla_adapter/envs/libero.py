@@ -231,13 +231,6 @@ class LiberoEnv:
     def object_names(self) -> list[str]:
         return list(self.env.env.objects_dict)
 
-    def object_state(self) -> np.ndarray:
-        """Privileged state: pos (3) + quat xyzw (4) of every object, in ``object_names()`` order."""
-        o = self.raw_obs
-        return np.concatenate([np.concatenate([o[f"{n}_pos"], o[f"{n}_quat"]]) for n in self.object_names()]).astype(
-            np.float32
-        )
-
     def environment_state(self) -> np.ndarray:
         """(20,) ``observation.environment_state`` (``ENVIRONMENT_STATE_NAMES``), the one place it is built: target
         object pos + xyzw quat, the basket's, then object - hand and basket - hand positions, with the target

@@ -14,9 +14,7 @@ from vla_adapter.envs import rendering_defaults
 STATE_DIM, ACTION_DIM = 39, 4  # metaworld observation / action sizes (sawyer_xyz_env.py)
 CAMERA = "corner"  # the camera most Meta-World image policies use
 CAMERA_KEY = "observation.images.image"
-# IMPORTANT: MuJoCo renders with the image origin at the bottom-left; the rows are flipped (img[::-1])
-# so that the stored image is upright. Stored and fed the same way everywhere (see flip below).
-FLIP_ROWS = True
+FPS = 80  # the env's control rate, 1 / dt (dt = 0.0125 s); what MetaWorldEnv.fps reads from the env
 # Instructions for the tasks we script; others get "<task words>" from the name (e.g. "drawer open").
 INSTRUCTIONS = {
     "pick-place-v3": "pick up the puck and place it at the goal",
@@ -56,7 +54,9 @@ def check_tasks(tasks: list[str]) -> list[str]:
 
 
 def flip(img: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(img[::-1]) if FLIP_ROWS else img
+    """IMPORTANT: MuJoCo renders with the image origin at the bottom-left; the rows are flipped so that the
+    stored image is upright, and it is stored and fed the same way everywhere."""
+    return np.ascontiguousarray(img[::-1])
 
 
 class MetaWorldEnv:

@@ -47,11 +47,6 @@ def sample_time(
     return ((s - b) / s).clamp(0.0, 1.0)
 
 
-def openpi_to_ours(t_openpi: torch.Tensor) -> torch.Tensor:
-    """openpi's time (noise at 1) -> ours (noise at 0)."""
-    return 1.0 - t_openpi
-
-
 def interpolate(x0: torch.Tensor, x1: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """x_t = (1 - t) x0 + t x1, with t (B,) broadcast over (B, ...)."""
     t = t.view(-1, *([1] * (x1.dim() - 1))).to(x1.dtype)
