@@ -320,3 +320,8 @@ def test_eval_defaults_to_what_the_checkpoint_trained_on_and_warns(tmp_path, cap
     err = capsys.readouterr().err
     assert "trained on data with resolution=32; evaluating with 48" in err and "fast_render=True" in err
     assert "not held out" not in err
+    # demonstrations from another seed's benchmark positions share none with the evaluator's: no warning
+    policy.training_data = {**policy.training_data, "generator_seed": 1}
+    ckpt = policy.save_pretrained(tmp_path / "mw_g1")
+    evaluate(ckpt, "metaworld:reach-v3", None, 1, steps=[1], out_dir=tmp_path / "c", max_steps=2, progress=False)
+    assert "not held out" not in capsys.readouterr().err

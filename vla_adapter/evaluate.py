@@ -98,17 +98,21 @@ def _make_env(kind: str, suite: str, task, resolution: int, seed: int, fast_rend
     return MetaWorldEnv(task, seed=seed, resolution=resolution or None, fast_render=fast_render)
 
 
-def _as_trained(data: dict, kind: str, tasks: list, resolution, fast_render, episodes: range) -> tuple[int, bool]:
+def _as_trained(
+    data: dict, kind: str, tasks: list, resolution, fast_render, episodes: range, seed: int = 0
+) -> tuple[int, bool]:
     """The camera resolution and render mode to evaluate with: the training data's (as the checkpoint records
     them) where not given (64 px, fast render when unrecorded); a one-line warning where a given one differs,
-    and where an episode starts where the training data did (not held out)."""
+    and where an episode starts where the training data did (not held out). Meta-World positions come from
+    the MT1 benchmark of a seed: demonstrations generated with another seed than ``seed`` share none."""
     for name, given in (("resolution", resolution), ("fast_render", fast_render)):
         if given is not None and name in data and given != data[name]:
             print(f"warning: the checkpoint was trained on data with {name}={data[name]!r}; evaluating with "
                   f"{given!r}", file=sys.stderr)  # fmt: skip
     resolution = data.get("resolution", 64) if resolution is None else resolution
     fast_render = data.get("fast_render", True) if fast_render is None else fast_render
-    for task in tasks:
+    other_positions = kind == "metaworld" and data.get("generator_seed", 0) != seed
+    for task in [] if other_positions else tasks:
         used = set(data.get("train_starts", {}).get(str(task), []))
         seen = [i for i in episodes if (i % 50 if kind == "metaworld" else i) in used]
         if seen:
@@ -306,7 +310,7 @@ def evaluate(
         digest, source = policy.metadata.get("checkpoint_sha256", "unknown"), policy_server
     cfg = policy.config
     resolution, fast_render = _as_trained(policy.training_data, kind, task_list, resolution, fast_render,
-                                          range(first_episode, first_episode + episodes_per_task))  # fmt: skip
+                                          range(first_episode, first_episode + episodes_per_task), seed)  # fmt: skip
     append = state_layout(kind, cfg.state_dim)
     from vla_adapter.envs import libero, metaworld
 

@@ -388,6 +388,7 @@ def describe_data(dataset, cfg: RecipeConfig) -> dict:
     if gen.is_file():
         args = files.read_json(gen).get("args", {})
         out["suite"] = args.get("suite")
+        out["generator_seed"] = int(args.get("seed", 0))  # Meta-World: the MT1 benchmark its positions come from
         if "fast_render" in args:
             out["fast_render"] = bool(args["fast_render"])
         starts: dict[str, list[int]] = {}
