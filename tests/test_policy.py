@@ -276,3 +276,17 @@ def test_initial_weights_come_from_config_seed_not_the_global_rng(finetune):
     torch.manual_seed(3)
     make_policy("pi")
     assert torch.equal(torch.rand(1), before)  # building a policy leaves the caller's RNG alone
+
+
+def test_inn_permutation_follows_config_seed():
+    """The 'permute' partition is drawn with the head's weights: from PolicyConfig.seed, not a fixed seed of 0."""
+
+    def splits(seed: int) -> list[torch.Tensor]:
+        opts = {**SMALL["flow_inn"], "inn_partition": "permute"}
+        cfg = PolicyConfig(head="flow_inn", head_options=opts, horizon=H, n_action_steps=3, image_size=64, seed=seed)
+        inn = VLAPolicy(cfg, stats=stats()).head.inn
+        return [getattr(inn, f"keep_{i}") for i in range(len(inn.nets))]
+
+    a, again, other = splits(0), splits(0), splits(1)
+    assert all(torch.equal(x, y) for x, y in zip(a, again, strict=True))
+    assert any(not torch.equal(x, y) for x, y in zip(a, other, strict=True))

@@ -26,14 +26,15 @@ class AdditiveCouplingINN(nn.Module):
         hidden: int = 256,
         cond_dim: int = 0,
         partition: str = "alternate",
-        seed: int = 0,
+        seed: int | None = None,
     ):
         """
         dim: size of the vectors it maps (>= 2; odd is fine). num_blocks: coupling blocks.
         hidden: width of each coupling network. cond_dim: size of the conditioning vector (0 = none).
         partition: 'alternate' (even / odd entries, swapped every block) or 'permute' (a fixed random
-        split per pair of blocks, swapped within the pair, drawn from ``seed``; stored as buffers, so saved
-        checkpoints keep it). Either way every entry is shifted at least once per two blocks.
+        split per pair of blocks, swapped within the pair, drawn from ``seed``, or with None from the global RNG,
+        which ``VLAPolicy`` seeds with ``PolicyConfig.seed`` before building its head; stored as buffers, so
+        saved checkpoints keep it). Either way every entry is shifted at least once per two blocks.
         """
         super().__init__()
         if dim < 2:
@@ -45,7 +46,7 @@ class AdditiveCouplingINN(nn.Module):
         if partition not in PARTITIONS:
             raise ValueError(f"partition must be one of {PARTITIONS}, got {partition!r}")
         self.dim, self.cond_dim = dim, cond_dim
-        gen = torch.Generator().manual_seed(seed)
+        gen = None if seed is None else torch.Generator().manual_seed(seed)
         self.nets = nn.ModuleList()
         for i in range(num_blocks):
             if partition == "alternate":
