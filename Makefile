@@ -28,14 +28,16 @@ $(STAMP): pyproject.toml
 demo: install
 	$(VENV)/bin/accelerate launch recipes/libero_flow_inn.py $(ARGS)
 
-# The heads compared by inference steps: trains (or reuses outputs/eval_matrix) pi, groot, flow_inn and l1 on
-# Meta-World and libero_object, evaluates each at steps 1, 2, 4, 10 (l1 once) on held-out starts, writes eval/results/.
+# The heads compared by inference steps: trains (or reuses outputs/eval_matrix) every registered head (pi, groot,
+# flow_inn, meanflow, l1) on Meta-World and libero_object, evaluates each at steps 1, 2, 4, 10 (l1 once) on held-out
+# starts, writes eval/results/. HEADS=pi,l1: those heads only (the summary keeps the others' results).
+HEADS_FLAG = $(if $(HEADS),--heads $(HEADS))
 eval: install
-	$(VENV)/bin/vla-adapter eval-matrix --preset full $(ARGS)
+	$(VENV)/bin/vla-adapter eval-matrix --preset full $(HEADS_FLAG) $(ARGS)
 
 # A small Meta-World matrix (~10 min): eval/results/quick/.
 eval-quick: install
-	$(VENV)/bin/vla-adapter eval-matrix --preset quick $(ARGS)
+	$(VENV)/bin/vla-adapter eval-matrix --preset quick $(HEADS_FLAG) $(ARGS)
 
 # Per-chunk latency of each head at steps 1, 2, 4, 10 behind the same tiny backbone, with ratios; then random-access
 # frame reads from a many-episode MP4 (video datasets).
