@@ -293,6 +293,8 @@ class VLAPolicy(nn.Module):
         from vla_adapter.hub import resolve_checkpoint
 
         d = resolve_checkpoint(directory)
+        if not (d / CONFIG_FILE).is_file() and (d / "policy" / CONFIG_FILE).is_file():
+            d = d / "policy"  # a training step's folder (checkpoints/step-N): its policy
         missing = [f for f in (CONFIG_FILE, WEIGHTS_FILE, STATS_FILE) if not (d / f).is_file()]
         if missing:
             raise FileNotFoundError(f"checkpoint {str(d)!r} is missing {missing}")
