@@ -1,6 +1,6 @@
 """Meta-World with the benchmark's scripted experts as demonstrations; any head (--head, default flow_inn).
 
-    accelerate launch recipes/metaworld_flow_inn.py                         # reach, push, button-press-topdown, drawer-close; tiny Qwen3-VL
+    accelerate launch recipes/metaworld_flow_inn.py  # reach, push, button-press-topdown, drawer-close; tiny Qwen3-VL
     accelerate launch recipes/metaworld_flow_inn.py --head pi --max-steps 100
     accelerate launch recipes/metaworld_flow_inn.py data.suite=metaworld:reach-v3 data.episodes_per_task=10
 

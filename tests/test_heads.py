@@ -19,8 +19,10 @@ SMALL = {
         "adapter_cond_dim": 16,
     },
     "l1": {"network_options": {"width": 32, "num_blocks": 4, "num_context_layers": 1, "num_future_tokens": 2}},
+    "meanflow": {"velocity": {"width": 32, "num_blocks": 4, "num_context_layers": 1, "num_future_tokens": 2}},
+    "diffusion": {"network_options": {"width": 32, "num_blocks": 4, "num_context_layers": 1, "num_future_tokens": 2}},
 }
-DEFAULT_STEPS = {"pi": 10, "groot": 4, "flow_inn": 1, "l1": 1}
+DEFAULT_STEPS = {"pi": 10, "groot": 4, "flow_inn": 1, "l1": 1, "meanflow": 1, "diffusion": 10}
 
 
 def head(name, **extra):
@@ -34,7 +36,7 @@ def features(b=B, length=L):
 
 
 def test_registry_and_defaults():
-    assert set(HEADS) == {"pi", "groot", "flow_inn", "l1"}
+    assert set(HEADS) == {"pi", "groot", "flow_inn", "l1", "meanflow", "diffusion"}
     for name, steps in DEFAULT_STEPS.items():
         assert make_head(name, action_dim=A, horizon=H, feature_dim=D).config.num_steps == steps
     assert make_head("pi", action_dim=A, horizon=H, feature_dim=D).config.time_schedule == "openpi_beta"
@@ -48,7 +50,7 @@ def test_shapes_and_loss_parts(name):
     f, actions, state = features(), torch.randn(B, H, A), torch.randn(B, S)
     out = h.compute_loss(f, actions, state)
     assert out["loss"].dim() == 0 and torch.isfinite(out["loss"])
-    assert ("l1_loss" if name == "l1" else "flow_loss") in out
+    assert {"l1": "l1_loss", "diffusion": "diffusion_loss"}.get(name, "flow_loss") in out
     if name == "flow_inn":
         assert {"recon_loss", "latent_loss"} <= set(out)
     out["loss"].backward()
@@ -214,7 +216,8 @@ def test_every_head_reads_the_state(name):
     a1, a2 = h.sample_actions(f, s1, num_steps=2, noise=noise), h.sample_actions(f, s2, num_steps=2, noise=noise)
     assert (a1 - a2).abs().amax(dim=(1, 2)).min() > 1e-4  # every sample's chunk moves with its state
     state = s1.clone().requires_grad_()
-    h.compute_loss(f, torch.randn(B, H, A), state, noise=noise, time=torch.rand(B))["loss"].backward()
+    _, t = h.draw_noise_and_time(B)  # (B,), or (B, 2) = (t, r) for meanflow
+    h.compute_loss(f, torch.randn(B, H, A), state, noise=noise, time=t)["loss"].backward()
     assert state.grad.abs().sum(dim=1).min() > 0
 
 
@@ -373,7 +376,7 @@ def test_options(name, options):
 
 
 def test_bad_input():
-    with pytest.raises(ValueError, match=r"unknown head 'flow-inn' \(did you mean 'flow_inn'\?\).*groot, l1, pi"):
+    with pytest.raises(ValueError, match=r"unknown head 'flow-inn' \(did you mean 'flow_inn'\?\).*meanflow, pi"):
         make_head("flow-inn", action_dim=A, horizon=H, feature_dim=D)
     with pytest.raises(ValueError, match="unknown option.*'widht'"):
         make_head("pi", action_dim=A, horizon=H, feature_dim=D, widht=3)

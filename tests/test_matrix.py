@@ -1,9 +1,11 @@
 """make eval's matrix: the table writer and its comparisons, the plots, and a tiny end-to-end run that trains
-four real checkpoints, evaluates them in Meta-World (l1 at one step count only) in two worker processes, then
-reuses everything."""
+a real checkpoint of every registered head, evaluates them in Meta-World (l1 at one step count only) in two
+worker processes, then reuses everything."""
 
 import dataclasses
 import json
+import subprocess
+from pathlib import Path
 
 import pytest
 
@@ -76,7 +78,7 @@ def test_tables_comparisons_and_plots(tmp_path):
 def test_presets_and_bad_preset():
     full, quick = preset("full"), preset("quick")
     assert [s.name for s in full.suites] == ["metaworld", "libero_object"] and full.steps == (1, 2, 4, 10)
-    assert quick.heads == full.heads == ("pi", "groot", "flow_inn", "l1")
+    assert quick.heads == full.heads == ("pi", "groot", "flow_inn", "meanflow", "diffusion", "l1")
     assert all(s.first_episode >= 10 for s in full.suites)
     assert head_steps("pi", full.steps) == (1, 2, 4, 10) and head_steps("l1", full.steps) == (1,)
     with pytest.raises(ValueError, match="unknown eval-matrix preset 'ful'"):
@@ -102,7 +104,7 @@ def test_tiny_matrix_end_to_end_and_reuse(tmp_path, capsys, monkeypatch):
     out, runs = tmp_path / "results", "runs"
     rows = run_matrix(cfg, out, runs=runs, progress=False)
     assert sorted((r["head"], r["num_steps"]) for r in rows) == sorted(
-        [(h, n) for h in ("pi", "groot", "flow_inn") for n in (1, 2)] + [("l1", 1)]
+        [(h, n) for h in ("pi", "groot", "flow_inn", "meanflow", "diffusion") for n in (1, 2)] + [("l1", 1)]
     )
     assert all(r["episodes"] == 1 and r["errors"] == 0 and r["latency_ms_mean"] > 0 for r in rows)
     assert all(0 < r["backbone_share"] < 1 for r in rows)
@@ -110,7 +112,8 @@ def test_tiny_matrix_end_to_end_and_reuse(tmp_path, capsys, monkeypatch):
     assert [r["episode"] for r in recs] == [3, 3] and all(r["env_steps"] == 6 for r in recs)
     assert not recs[0]["checkpoint"].startswith("/")  # inside the working folder: recorded relative
     manifest = json.loads((out / "matrix.json").read_text())
-    assert set(manifest["jobs"]) == {"mw/pi", "mw/groot", "mw/flow_inn", "mw/l1"} and manifest["wall_s"]["total"] > 0
+    assert set(manifest["jobs"]) == {f"mw/{h}" for h in ("pi", "groot", "flow_inn", "meanflow", "diffusion", "l1")}
+    assert manifest["wall_s"]["total"] > 0
     assert (out / "logs" / "train_mw_groot.log").read_text().count("final loss") == 1
     assert (out / "success_vs_steps.png").read_bytes()[:8] == PNG_MAGIC
 
@@ -136,3 +139,15 @@ def test_cli_refuses_bad_settings_in_one_line(capsys, tmp_path):
     assert cli_main(["eval-matrix", "--preset", "quick", "--workers", "0", "--out", str(tmp_path / "o")]) == 2
     assert "--workers must be >= 1" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()  # nothing written before the settings are known to be good
+
+
+def test_make_eval_passes_heads_to_the_matrix():
+    """``make eval HEADS=pi,l1`` (the README's subset) must reach ``--heads``; without HEADS no flag."""
+    root = Path(__file__).resolve().parents[1]
+
+    def dry(*args):
+        out = subprocess.run(["make", "-n", *args], cwd=root, capture_output=True, text=True, check=True).stdout
+        return [line for line in out.splitlines() if "eval-matrix" in line]
+
+    assert dry("eval", "HEADS=pi,l1") == [".venv/bin/vla-adapter eval-matrix --preset full --heads pi,l1 "]
+    assert "--heads" not in dry("eval")[0] and "--heads meanflow" in dry("eval-quick", "HEADS=meanflow")[0]

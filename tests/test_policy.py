@@ -131,6 +131,16 @@ def test_save_load_round_trip(name, tmp_path):
     assert loaded.normalizer.to_dict() == policy.normalizer.to_dict()
 
 
+def test_a_training_step_folder_loads_its_policy(tmp_path):
+    """``checkpoints/step-N`` (what a user copies from the training log's folder) loads its ``policy/``."""
+    policy = make_policy("pi").eval()
+    policy.save_pretrained(tmp_path / "step-000003" / "policy")
+    loaded = VLAPolicy.from_pretrained(tmp_path / "step-000003")
+    assert all(torch.equal(v, loaded.state_dict()[k]) for k, v in policy.state_dict().items())
+    with pytest.raises(FileNotFoundError, match="is missing"):
+        VLAPolicy.from_pretrained(tmp_path)
+
+
 def test_save_from_a_gathered_state_dict(tmp_path):
     """What the trainer writes under FSDP: the whole weights gathered as separate copies (tied weights too, which
     safetensors would refuse as shared storage and load_model as two names). Written once each, as save_model does."""

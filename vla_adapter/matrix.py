@@ -36,7 +36,14 @@ from pathlib import Path
 from vla_adapter import files
 from vla_adapter.recipes import METAWORLD_TASKS
 
-HEADS = ("pi", "groot", "flow_inn", "l1")  # the tables' order; every registered head is in the matrix
+HEADS = (
+    "pi",
+    "groot",
+    "flow_inn",
+    "meanflow",
+    "diffusion",
+    "l1",
+)  # the tables' order; every registered head is in the matrix
 
 
 def registered_heads() -> tuple:
@@ -394,7 +401,8 @@ def per_task(cfg: MatrixConfig, out: Path) -> str:
                 cells.setdefault((str(r["task"]), f"{h}@{r['num_steps']}"), []).append(bool(r["success"]))
         if not cells:
             continue
-        cols = [f"{h}@{n}" for h in heads for n in head_steps(h, cfg.steps)]
+        with_episodes = {c for _, c in cells}  # a head not evaluated (yet) gets no columns
+        cols = [c for h in heads for n in head_steps(h, cfg.steps) if (c := f"{h}@{n}") in with_episodes]
         tasks = sorted({t for t, _ in cells}, key=lambda t: (len(t), t))
         lines = [f"| {s.name} task | " + " | ".join(cols) + " |", "|---|" + "---:|" * len(cols)]
         for t in tasks:

@@ -99,6 +99,8 @@ CPU_HEAD_OPTIONS = {
     "flow_inn": {"velocity": _DIT, "inn_hidden": 128},
     "groot": _DIT,
     "l1": {"network_options": _DIT},  # the same DiT as a one-pass regressor
+    "meanflow": {"velocity": _DIT},  # the same DiT for the mean velocity (continuous time: heads/meanflow.py)
+    "diffusion": {"network_options": _DIT},  # the same DiT predicting the noise
     # pi0.5's time conditioning (adaptive norms): on a state-only conditional problem pi0's time-into-the-action-
     # tokens MLP left sampled MSE at 0.42 of the target variance after 1500 steps against 0.065 with adanorm
     # (openpi's 4e-3 minimum sinusoid period feeds the tokens near-random features at this scale)

@@ -1,6 +1,6 @@
-"""Action heads, registered by name: ``make_head("pi" | "groot" | "flow_inn" | "l1", ...)``."""
+"""Action heads, registered by name: ``make_head(name, ...)`` with name one of ``HEADS`` (``vla-adapter heads``)."""
 
-from vla_adapter.heads import flow_inn, groot, l1, pi  # noqa: F401  (registers the heads)
+from vla_adapter.heads import diffusion, flow_inn, groot, l1, meanflow, pi  # noqa: F401  (registers the heads)
 from vla_adapter.heads.base import (
     HEADS,
     ActionHead,
@@ -10,11 +10,13 @@ from vla_adapter.heads.base import (
     make_head,
     register_head,
 )
+from vla_adapter.heads.diffusion import DiffusionHead, DiffusionHeadConfig
 from vla_adapter.heads.flow import FlowHeadConfig, FlowMatchingHead
 from vla_adapter.heads.flow_inn import FlowINNHead, FlowINNHeadConfig
 from vla_adapter.heads.groot import GrootHead, GrootHeadConfig
 from vla_adapter.heads.inn import AdditiveCouplingINN
 from vla_adapter.heads.l1 import L1Head, L1HeadConfig
+from vla_adapter.heads.meanflow import MeanFlowHead, MeanFlowHeadConfig
 from vla_adapter.heads.pi import PiHead, PiHeadConfig
 
 __all__ = [
@@ -22,6 +24,8 @@ __all__ = [
     "ActionHead",
     "AdditiveCouplingINN",
     "BackboneFeatures",
+    "DiffusionHead",
+    "DiffusionHeadConfig",
     "FlowHeadConfig",
     "FlowINNHead",
     "FlowINNHeadConfig",
@@ -31,6 +35,8 @@ __all__ = [
     "HeadConfig",
     "L1Head",
     "L1HeadConfig",
+    "MeanFlowHead",
+    "MeanFlowHeadConfig",
     "PiHead",
     "PiHeadConfig",
     "head_config",

@@ -196,8 +196,11 @@ class FlowMatchingHead(ActionHead):
         else:
             x0 = noise.to(features.hidden)  # the features' device and dtype
         ctx = self.encode(features, state)  # once per call, whatever num_steps is
-        x1 = euler_integrate(lambda x, t: self.velocity(x, t, ctx), x0, num_steps)
-        return self.finish(x1, ctx)
+        return self.finish(self.integrate(x0, num_steps, ctx), ctx)
+
+    def integrate(self, x0: torch.Tensor, num_steps: int, ctx: dict) -> torch.Tensor:
+        """x0 (B, H, A) at t = 0 -> the chunk at t = 1; Euler on the velocity (MeanFlow steps its mean velocity)."""
+        return euler_integrate(lambda x, t: self.velocity(x, t, ctx), x0, num_steps)
 
     def finish(self, x: torch.Tensor, ctx: dict) -> torch.Tensor:
         """What happens to the integrated chunk; flow + INN applies its adapter here."""

@@ -33,8 +33,20 @@ from vla_adapter.heads.inn import PARTITIONS, AdditiveCouplingINN
 from vla_adapter.heads.pi import PiExpert, PiHeadConfig
 
 VELOCITY_NETS = {"groot": (GrootHeadConfig, GrootDiT), "pi": (PiHeadConfig, PiExpert)}
-# Fields of the velocity network's config that belong to the flow, not to the network: taken from here.
+# Fields of the velocity network's config that belong to the flow, not to the network: taken from the head's.
 _FLOW_FIELDS = {f.name for f in dataclasses.fields(FlowHeadConfig)}
+
+
+def network_config(name: str, options: dict, head_config, what: str = "velocity"):
+    """The config of network ``name`` ('groot' | 'pi') with architecture ``options``; its sizes (and, for a
+    flow head, its flow settings) come from ``head_config``. Unknown options: one ValueError naming them."""
+    net_config, _ = VELOCITY_NETS[name]
+    allowed = {f.name for f in dataclasses.fields(net_config)} - _FLOW_FIELDS
+    unknown = sorted(set(options) - allowed)
+    if unknown:
+        raise ValueError(f"unknown {what} option(s) {unknown} for {name!r}; options: {sorted(allowed)}")
+    shared = {f.name: getattr(head_config, f.name) for f in dataclasses.fields(head_config) if f.name in _FLOW_FIELDS}
+    return net_config(**shared, **options)
 
 
 @dataclass
@@ -63,15 +75,7 @@ class FlowINNHeadConfig(FlowHeadConfig):
         self.velocity_config()  # validates the nested options now, with the network's own messages
 
     def velocity_config(self):
-        net_config, _ = VELOCITY_NETS[self.velocity_net]
-        allowed = {f.name for f in dataclasses.fields(net_config)} - _FLOW_FIELDS
-        unknown = sorted(set(self.velocity) - allowed)
-        if unknown:
-            raise ValueError(
-                f"unknown velocity option(s) {unknown} for {self.velocity_net!r}; options: {sorted(allowed)}"
-            )
-        shared = {f: getattr(self, f) for f in _FLOW_FIELDS}
-        return net_config(**shared, **self.velocity)
+        return network_config(self.velocity_net, self.velocity, self)
 
 
 @register_head("flow_inn")

@@ -28,18 +28,18 @@ class GrootHeadConfig(FlowHeadConfig):
     mlp_ratio: float = 4.0  # MLP hidden = width * mlp_ratio
     num_context_layers: int = 2  # self-attention layers over the backbone tokens (GR00T's vl_self_attention)
     num_future_tokens: int = 8  # learned tokens between the state and the actions (GR00T: 32)
-    num_time_buckets: int = 1000  # t is discretized to floor(t * buckets) before embedding, as in GR00T
+    num_time_buckets: int = 1000  # t is discretized to floor(t * buckets) before embedding, as in GR00T; 0 = t itself
     num_steps: int = 4  # default inference steps
     time_schedule: str = "groot_beta"  # GR00T's (s - Beta(1.5, 1)) / s with s = 0.999
     state_in_adaln: bool = False  # also add the state's embedding to the adaLN conditioning (GR00T: token only)
 
     def __post_init__(self):
         super().__post_init__()
-        check_positive(self, "width", "num_blocks", "num_heads", "mlp_ratio", "num_time_buckets")
-        if self.num_context_layers < 0 or self.num_future_tokens < 0:
+        check_positive(self, "width", "num_blocks", "num_heads", "mlp_ratio")
+        if min(self.num_context_layers, self.num_future_tokens, self.num_time_buckets) < 0:
             raise ValueError(
-                f"GrootHeadConfig: num_context_layers and num_future_tokens must be >= 0, "
-                f"got {self.num_context_layers}, {self.num_future_tokens}"
+                f"GrootHeadConfig: num_context_layers, num_future_tokens and num_time_buckets must be >= 0, "
+                f"got {self.num_context_layers}, {self.num_future_tokens}, {self.num_time_buckets}"
             )
         if self.width % self.num_heads or self.width % 2:
             raise ValueError(
@@ -91,7 +91,10 @@ class GrootDiT(VelocityNet):
 
     def forward(self, x_t, t, ctx):
         cfg = self.cfg
-        buckets = torch.floor(t * cfg.num_time_buckets).clamp(max=cfg.num_time_buckets - 1)  # (B,)
+        if cfg.num_time_buckets:
+            buckets = torch.floor(t * cfg.num_time_buckets).clamp(max=cfg.num_time_buckets - 1)  # (B,)
+        else:  # continuous t (MeanFlow differentiates through the embedding; a floor has no derivative)
+            buckets = t
         # GR00T's frequencies exp(-i ln(1e4) / half) as periods 2π .. 2π·1e4 (a period of 1 is constant on integers)
         temb = sinusoidal_embedding(buckets, cfg.width, 2 * math.pi, 2 * math.pi * 1e4).to(x_t.dtype)  # (B, W)
         a = self.action_w1(x_t)  # (B, H, W)
@@ -101,6 +104,8 @@ class GrootDiT(VelocityNet):
         cond = self.time_mlp(temb)  # (B, W)
         if ctx["state_cond"] is not None:
             cond = cond + ctx["state_cond"]
+        if ctx.get("extra_cond") is not None:  # a head's own conditioning (MeanFlow: the interval's end)
+            cond = cond + ctx["extra_cond"]
         for i, block in enumerate(self.blocks):
             if i in ctx["kv"]:
                 tokens = block(tokens, cond=cond, ctx_kv=ctx["kv"][i], ctx_mask=ctx["mask"])

@@ -13,14 +13,11 @@ backbone only supplies features (the project's contract), so the decoder is a sm
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 
 import torch
 
 from vla_adapter.heads.base import ActionHead, HeadConfig, check_choice, expand_action_mask, register_head
-
-_NETWORK_FIELDS = {f.name for f in dataclasses.fields(HeadConfig)}
 
 
 def _networks() -> dict:
@@ -41,16 +38,9 @@ class L1HeadConfig(HeadConfig):
         self.network_config()  # validates the nested options now, with the network's own messages
 
     def network_config(self):
-        net_config, _ = _networks()[self.network]
-        from vla_adapter.heads.flow import FlowHeadConfig
+        from vla_adapter.heads.flow_inn import network_config
 
-        allowed = {f.name for f in dataclasses.fields(net_config)} - {
-            f.name for f in dataclasses.fields(FlowHeadConfig)
-        }
-        unknown = sorted(set(self.network_options) - allowed)
-        if unknown:
-            raise ValueError(f"unknown network option(s) {unknown} for {self.network!r}; options: {sorted(allowed)}")
-        return net_config(**{f: getattr(self, f) for f in _NETWORK_FIELDS}, **self.network_options)
+        return network_config(self.network, self.network_options, self, what="network")
 
 
 @register_head("l1")

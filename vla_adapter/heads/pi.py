@@ -84,6 +84,8 @@ class PiExpert(VelocityNet):
             cond = None
         else:
             cond = self.time_mlp(temb)  # (B, W)
+            if ctx.get("extra_cond") is not None:  # a head's own conditioning (MeanFlow: the interval's end)
+                cond = cond + ctx["extra_cond"]
         if ctx["state_tok"] is not None:
             tokens = torch.cat([ctx["state_tok"], tokens], dim=1)  # (B, 1 + H, W)
         for layer, kv in zip(self.layers, ctx["prefix_kv"], strict=True):
