@@ -47,9 +47,10 @@ def _exact(prediction):
 
 @pytest.mark.parametrize("prediction", ["sample", "epsilon"])
 def test_ddim_with_the_exact_prediction_maps_noise_onto_the_data(prediction, monkeypatch):
-    """DDIM with eta = 0 is deterministic and, with the exact prediction (of the noise or of x1), carries N(0, 1) onto the data's
-    Gaussian along the probability-flow map z -> MU + SIGMA z, to a first-order discretization error (measured:
-    max 0.26 at 10 steps, 0.028 at 100); one step from pure noise lands on the mean (the spread is lost)."""
+    """DDIM with eta = 0 is deterministic and, with the exact prediction (of the noise or of x1), carries
+    N(0, 1) onto the data's Gaussian along the probability-flow map z -> MU + SIGMA z, to a first-order
+    discretization error (measured with eps: max 0.26 at 10 steps, 0.028 at 100); one step from pure noise
+    lands on the mean (the spread is lost)."""
     h = head("diffusion", clip_sample=0.0, prediction=prediction).double()
     monkeypatch.setattr(h, "_predict", _exact(prediction))
     z = torch.randn(256, H, A, dtype=torch.float64, generator=torch.Generator().manual_seed(0))

@@ -147,7 +147,8 @@ def test_make_eval_passes_heads_to_the_matrix():
 
     def dry(*args):
         out = subprocess.run(["make", "-n", *args], cwd=root, capture_output=True, text=True, check=True).stdout
-        return [line for line in out.splitlines() if "eval-matrix" in line]
+        return [" ".join(line.split()) for line in out.splitlines() if "eval-matrix" in line]
 
-    assert dry("eval", "HEADS=pi,l1") == [".venv/bin/vla-adapter eval-matrix --preset full --heads pi,l1 "]
+    assert dry("eval", "HEADS=pi,l1") == [".venv/bin/vla-adapter eval-matrix --preset full --heads pi,l1"]
+    assert dry("eval", "SUITES=metaworld")[0].endswith("--preset full --suites metaworld")
     assert "--heads" not in dry("eval")[0] and "--heads meanflow" in dry("eval-quick", "HEADS=meanflow")[0]

@@ -117,7 +117,7 @@ def _eval_run(args, tasks, steps) -> int:
 
 
 def _eval_matrix(args) -> int:
-    from vla_adapter.matrix import check_heads, preset, run_matrix
+    from vla_adapter.matrix import check_heads, check_suites, preset, run_matrix
 
     cfg = preset(args.preset)
     if args.workers is not None:
@@ -126,6 +126,8 @@ def _eval_matrix(args) -> int:
         cfg.workers = args.workers
     if args.heads:
         cfg.heads = check_heads(args.heads.split(","))
+    if args.suites:
+        cfg.run_suites = check_suites(cfg, args.suites.split(","))
     out = args.out or ("eval/results" if args.preset == "full" else f"eval/results/{args.preset}")
     runs = args.runs or ("outputs/eval_matrix" if args.preset == "full" else f"outputs/eval_matrix_{args.preset}")
     run_matrix(cfg, out, runs=runs)
@@ -243,6 +245,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--workers", type=int, default=None, help="jobs at once, one thread each (default 2)")
     p.add_argument("--heads", default=None, help="comma-separated heads to train and evaluate (default: all)")
+    p.add_argument("--suites", default=None, help="comma-separated suites to train and evaluate (default: all; "
+                   "the summary keeps the others' results)")  # fmt: skip
     p.set_defaults(func=_eval_matrix)
     p = sub.add_parser("bench", help="per-chunk latency of each head at each step count behind one backbone")
     p.add_argument("--steps", default="1,2,4,10", help="comma-separated step counts")

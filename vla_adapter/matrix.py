@@ -77,6 +77,17 @@ class MatrixConfig:
     steps: tuple = (1, 2, 4, 10)
     workers: int = 2
     seed: int = 0
+    run_suites: tuple | None = None  # names of the suites to train and evaluate (None = all); the summary keeps all
+
+
+def check_suites(cfg: MatrixConfig, names: list[str]) -> tuple:
+    """Suite names of ``cfg``, in the order given; one-line error for an unknown or repeated one."""
+    known = [s.name for s in cfg.suites]
+    names = [n.strip() for n in names if n.strip()]
+    bad = [n for n in names if n not in known]
+    if not names or bad or len(set(names)) != len(names):
+        raise ValueError(f"--suites wants distinct suites of this preset ({', '.join(known)}), got {','.join(names)!r}")
+    return tuple(names)
 
 
 def preset(name: str) -> MatrixConfig:
@@ -233,16 +244,17 @@ def run_matrix(cfg: MatrixConfig, out: str | Path, runs: str | Path = "outputs/e
     out, runs = Path(out), Path(runs)
     start = time.perf_counter()
     # Bad settings fail here, in one line, before anything heavy (overrides, suites, task ids, run folders).
-    configs = {(s.name, h): recipe_config(s, h, runs, cfg.seed) for s in cfg.suites for h in cfg.heads}
+    active = [s for s in cfg.suites if cfg.run_suites is None or s.name in cfg.run_suites]
+    configs = {(s.name, h): recipe_config(s, h, runs, cfg.seed) for s in active for h in cfg.heads}
     from vla_adapter.envs import parse_suite
 
-    for s in cfg.suites:
+    for s in active:
         parse_suite(s.eval_suite, s.tasks)
     for c in configs.values():
         check_run_folder(c)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
-    for s in cfg.suites:  # the demonstrations first, once per suite (the generator uses every core itself)
+    for s in active:  # the demonstrations first, once per suite (the generator uses every core itself)
         t0 = time.perf_counter()
         print(f"[matrix] data for {s.name} ...", flush=True)
         load_data(configs[(s.name, cfg.heads[0])])
@@ -255,7 +267,7 @@ def run_matrix(cfg: MatrixConfig, out: str | Path, runs: str | Path = "outputs/e
     results: dict = {}
     # Our own queue, not the pool's: a finished training's evaluation goes first, so results of the first
     # suite come while the next one trains.
-    queue = [("train", s, h) for s in cfg.suites for h in cfg.heads]
+    queue = [("train", s, h) for s in active for h in cfg.heads]
     try:
         with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=ctx, max_tasks_per_child=1) as pool:
             pending: dict = {}
@@ -466,14 +478,28 @@ def write_manifest(cfg: MatrixConfig, out: Path, runs: Path, results: dict, timi
     from vla_adapter import __version__
     from vla_adapter.evaluate import portable_path
 
+    jobs = {
+        f"{s}/{h}": {k: portable_path(v) if k == "checkpoint" else v for k, v in r.items()}
+        for (s, h), r in results.items()
+    }
+    path = out / "matrix.json"
+    earlier = json.loads(path.read_text()) if path.is_file() else {}
+    if earlier and (cfg.run_suites is not None or set(cfg.heads) != set(registered_heads())):
+        # a subset run (--heads / --suites): the other cells' jobs and times stay, with when they ran
+        jobs = {**earlier.get("jobs", {}), **jobs}
+        old = {k: v for k, v in earlier.get("wall_s", {}).items() if k != "total" and k not in timings}
+        runs_before = earlier.get("earlier_runs", []) + [
+            {"finished": earlier.get("finished"), "total_s": earlier.get("wall_s", {}).get("total")}
+        ]
+        timings = {**old, **timings}
+    else:
+        runs_before = []
     manifest = {
         "config": dataclasses.asdict(cfg),
         "runs": portable_path(runs),
-        "jobs": {
-            f"{s}/{h}": {k: portable_path(v) if k == "checkpoint" else v for k, v in r.items()}
-            for (s, h), r in results.items()
-        },
+        "jobs": jobs,
         "wall_s": timings,
+        "earlier_runs": runs_before,
         "versions": {"vla_adapter": __version__, "torch": torch.__version__, "python": platform.python_version()},
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(terse=True)},
         "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
