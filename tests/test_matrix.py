@@ -14,10 +14,12 @@ from vla_adapter.matrix import (
     MatrixConfig,
     SuiteSpec,
     check_heads,
+    check_suites,
     compare,
     head_steps,
     preset,
     run_matrix,
+    write_manifest,
     write_results,
 )
 
@@ -152,3 +154,24 @@ def test_make_eval_passes_heads_to_the_matrix():
     assert dry("eval", "HEADS=pi,l1") == [".venv/bin/vla-adapter eval-matrix --preset full --heads pi,l1"]
     assert dry("eval", "SUITES=metaworld")[0].endswith("--preset full --suites metaworld")
     assert "--heads" not in dry("eval")[0] and "--heads meanflow" in dry("eval-quick", "HEADS=meanflow")[0]
+
+
+def test_a_subset_run_keeps_the_other_suites_jobs_in_the_manifest(tmp_path):
+    """``--suites metaworld`` after a full run: matrix.json keeps libero_object's jobs and times, and says when
+    the earlier run finished; a full run replaces everything."""
+    full = preset("full")
+    assert check_suites(full, ["metaworld"]) == ("metaworld",)
+    with pytest.raises(ValueError, match="distinct suites of this preset"):
+        check_suites(full, ["meta-world"])
+    write_manifest(full, tmp_path, tmp_path / "runs", {("libero_object", "pi"): {"train_s": 5.0}},
+                   {"train/libero_object/pi": 5.0, "total": 9.0})  # fmt: skip
+    subset = dataclasses.replace(full, run_suites=("metaworld",))
+    write_manifest(subset, tmp_path, tmp_path / "runs", {("metaworld", "pi"): {"train_s": 7.0}},
+                   {"train/metaworld/pi": 7.0, "total": 8.0})  # fmt: skip
+    m = json.loads((tmp_path / "matrix.json").read_text())
+    assert set(m["jobs"]) == {"libero_object/pi", "metaworld/pi"}
+    assert m["wall_s"] == {"train/libero_object/pi": 5.0, "train/metaworld/pi": 7.0, "total": 8.0}
+    assert [r["total_s"] for r in m["earlier_runs"]] == [9.0]
+    write_manifest(full, tmp_path, tmp_path / "runs", {("metaworld", "l1"): {"train_s": 1.0}}, {"total": 2.0})
+    m = json.loads((tmp_path / "matrix.json").read_text())
+    assert set(m["jobs"]) == {"metaworld/l1"} and m["earlier_runs"] == []
