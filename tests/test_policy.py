@@ -222,8 +222,10 @@ def test_python_api_observations(policy):
 
 
 def test_bad_configs_and_checkpoints(policy, tmp_path):
-    with pytest.raises(ValueError, match="unknown head 'diffusion'.*known heads: flow_inn, groot, l1, pi"):
-        VLAPolicy(PolicyConfig(head="diffusion"))
+    with pytest.raises(
+        ValueError, match="unknown head 'act'.*known heads: diffusion, flow_inn, groot, l1, meanflow, pi"
+    ):
+        VLAPolicy(PolicyConfig(head="act"))
     with pytest.raises(ValueError, match="n_action_steps"):
         PolicyConfig(horizon=4, n_action_steps=5)
     with pytest.raises(FileNotFoundError, match="does not exist"):
