@@ -142,7 +142,7 @@ def _preset_metaworld(head: str) -> RecipeConfig:
     DART noise 0.2 on the executed actions 45/52 (reach 13/13); with 20 demos per task 47/52; and executing 4 of
     each 8-action chunk before re-planning 50/52 (push 11/13). Then 6000 steps instead of 3000 (every head): with
     3000, flow_inn@1 got 41/52 (make eval of 2026-12-16: reach 9/13, every goal at z >= 0.238 missed, its chunk
-    there pointing down the way button-press's does near the button); with 6000, 52/52."""
+    there pointing down); with 6000, 52/52."""
     cfg = _preset_default(head)
     cfg.policy = dataclasses.replace(cfg.policy, action_dim=4, state_dim=39, n_action_steps=4)
     cfg.train = dataclasses.replace(cfg.train, output_dir=f"outputs/metaworld_{head}", max_steps=6000)
