@@ -100,6 +100,22 @@ class ActionHead(nn.Module):
     ) -> torch.Tensor:  # (B, H, A), normalized
         raise NotImplementedError
 
+    def training_draws(self, x1: torch.Tensor, noise, time, time_shape: tuple = (), what: str = ""):
+        """``noise`` and ``time`` as given, or from ``draw_noise_and_time`` where None; one-line error unless
+        they are (B, H, A) and (B, *time_shape) (``what`` names the time's parts in that message)."""
+        b = x1.shape[0]
+        if noise is None or time is None:
+            drawn_noise, drawn_time = self.draw_noise_and_time(b, x1.device)
+            noise = drawn_noise if noise is None else noise
+            time = drawn_time if time is None else time
+        want = (b, *time_shape)
+        if tuple(noise.shape) != tuple(x1.shape) or tuple(time.shape) != want:
+            raise ValueError(
+                f"noise must be {tuple(x1.shape)} and time {want}{what}, got {tuple(noise.shape)} and "
+                f"{tuple(time.shape)}"
+            )
+        return noise, time
+
     # ---- input checks shared by every head (cheap, before any heavy work) ----
     def check_inputs(self, features: BackboneFeatures, state, actions=None) -> None:
         cfg = self.config

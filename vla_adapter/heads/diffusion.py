@@ -107,15 +107,7 @@ class DiffusionHead(ActionHead):
         mask = expand_action_mask(action_mask, actions)  # (B, H, A) float
         ctx = self.net.encode(features, state)
         x1 = actions * mask  # padded entries -> 0 so their values never reach the network
-        b = x1.shape[0]
-        if noise is None or time is None:
-            drawn_noise, drawn_k = self.draw_noise_and_time(b, x1.device)
-            noise = drawn_noise if noise is None else noise
-            time = drawn_k if time is None else time
-        if tuple(noise.shape) != tuple(x1.shape) or tuple(time.shape) != (b,):
-            raise ValueError(
-                f"noise must be {tuple(x1.shape)} and time ({b},), got {tuple(noise.shape)} and {tuple(time.shape)}"
-            )
+        noise, time = self.training_draws(x1, noise, time)
         eps, k = noise.to(x1), time.to(x1.device).long().clamp(0, self.config.num_train_steps - 1)
         abar = self.alphas_cumprod[k].to(x1.dtype).view(-1, 1, 1)  # (B, 1, 1)
         x_k = abar.sqrt() * x1 + (1 - abar).sqrt() * eps

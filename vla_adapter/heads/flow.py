@@ -164,15 +164,7 @@ class FlowMatchingHead(ActionHead):
         mask = expand_action_mask(action_mask, actions)  # (B, H, A) float
         ctx = self.encode(features, state)
         x1 = actions * mask  # (B, H, A); padded entries -> 0 so their values never reach the network
-        if noise is None or time is None:
-            drawn_noise, drawn_time = self.draw_noise_and_time(x1.shape[0], x1.device)
-            noise = drawn_noise if noise is None else noise
-            time = drawn_time if time is None else time
-        if tuple(noise.shape) != tuple(x1.shape) or tuple(time.shape) != (x1.shape[0],):
-            raise ValueError(
-                f"noise must be {tuple(x1.shape)} and time ({x1.shape[0]},), got "
-                f"{tuple(noise.shape)} and {tuple(time.shape)}"
-            )
+        noise, time = self.training_draws(x1, noise, time)
         x0, t = noise.to(x1), time.to(x1)
         x_t = interpolate(x0, x1, t)
         v = self.velocity(x_t, t, ctx)  # (B, H, A)

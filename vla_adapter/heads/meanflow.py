@@ -112,16 +112,7 @@ class MeanFlowHead(FlowMatchingHead):
         mask = expand_action_mask(action_mask, actions)  # (B, H, A) float
         ctx = self.encode(features, state)
         x1 = actions * mask  # padded entries -> 0 so their values never reach the network
-        b = x1.shape[0]
-        if noise is None or time is None:
-            drawn_noise, drawn_time = self.draw_noise_and_time(b, x1.device)
-            noise = drawn_noise if noise is None else noise
-            time = drawn_time if time is None else time
-        if tuple(noise.shape) != tuple(x1.shape) or tuple(time.shape) != (b, 2):
-            raise ValueError(
-                f"noise must be {tuple(x1.shape)} and time ({b}, 2) = (t, r), got "
-                f"{tuple(noise.shape)} and {tuple(time.shape)}"
-            )
+        noise, time = self.training_draws(x1, noise, time, time_shape=(2,), what=" = (t, r)")
         x0, time = noise.to(x1), time.to(x1)
         t, r = time[:, 0], time[:, 1]
         x_t, v = interpolate(x0, x1, t), x1 - x0
