@@ -10,6 +10,7 @@ SMALL = {
     "groot": {"width": 32, "num_blocks": 2, "num_context_layers": 1, "num_future_tokens": 2},
     "flow_inn": {"velocity": {"width": 32, "num_blocks": 2, "num_context_layers": 1}, "inn_hidden": 32},
     "l1": {"network_options": {"width": 32, "num_blocks": 2, "num_context_layers": 1, "num_future_tokens": 2}},
+    "maniflow": {"velocity": {"width": 32, "num_blocks": 2, "num_context_layers": 1}},
     "meanflow": {"velocity": {"width": 32, "num_blocks": 2, "num_context_layers": 1}},
     "diffusion": {"network_options": {"width": 32, "num_blocks": 2, "num_context_layers": 1}},
 }

@@ -12,13 +12,14 @@ def test_bench_reports_every_head_and_step_count():
     """Every registered head, at every step count where steps matter (l1 decodes in one pass: timed once)."""
     result = run_bench(steps=(1, 4, 10), repeats=2, warmup=1, image_size=32, head_options=SMALL)
     assert {(r["head"], r["num_steps"]) for r in result["rows"]} == {
-        (h, n) for h in ("pi", "groot", "flow_inn", "meanflow", "diffusion") for n in (1, 4, 10)
+        (h, n) for h in ("pi", "groot", "flow_inn", "maniflow", "meanflow", "diffusion") for n in (1, 4, 10)
     } | {("l1", 1)}
     assert all(r["head_ms"] > 0 and 0 < r["head_share"] < 1 for r in result["rows"])
     assert all(abs(r["chunk_ms"] - r["head_ms"] - result["backbone_ms"]["median"]) < 1e-9 for r in result["rows"])
     assert set(result["ratios"]) == {
         "flow_inn@1 / pi@10",
         "flow_inn@1 / groot@4",
+        "flow_inn@1 / maniflow@1",
         "flow_inn@1 / meanflow@1",
         "flow_inn@1 / diffusion@10",
         "flow_inn@1 / l1@1",

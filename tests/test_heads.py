@@ -19,10 +19,11 @@ SMALL = {
         "adapter_cond_dim": 16,
     },
     "l1": {"network_options": {"width": 32, "num_blocks": 4, "num_context_layers": 1, "num_future_tokens": 2}},
+    "maniflow": {"velocity": {"width": 32, "num_blocks": 4, "num_context_layers": 1, "num_future_tokens": 2}},
     "meanflow": {"velocity": {"width": 32, "num_blocks": 4, "num_context_layers": 1, "num_future_tokens": 2}},
     "diffusion": {"network_options": {"width": 32, "num_blocks": 4, "num_context_layers": 1, "num_future_tokens": 2}},
 }
-DEFAULT_STEPS = {"pi": 10, "groot": 4, "flow_inn": 1, "l1": 1, "meanflow": 1, "diffusion": 10}
+DEFAULT_STEPS = {"pi": 10, "groot": 4, "flow_inn": 1, "l1": 1, "maniflow": 1, "meanflow": 1, "diffusion": 10}
 
 
 def head(name, **extra):
@@ -36,7 +37,7 @@ def features(b=B, length=L):
 
 
 def test_registry_and_defaults():
-    assert set(HEADS) == {"pi", "groot", "flow_inn", "l1", "meanflow", "diffusion"}
+    assert set(HEADS) == {"pi", "groot", "flow_inn", "l1", "maniflow", "meanflow", "diffusion"}
     for name, steps in DEFAULT_STEPS.items():
         assert make_head(name, action_dim=A, horizon=H, feature_dim=D).config.num_steps == steps
     assert make_head("pi", action_dim=A, horizon=H, feature_dim=D).config.time_schedule == "openpi_beta"
@@ -216,7 +217,7 @@ def test_every_head_reads_the_state(name):
     a1, a2 = h.sample_actions(f, s1, num_steps=2, noise=noise), h.sample_actions(f, s2, num_steps=2, noise=noise)
     assert (a1 - a2).abs().amax(dim=(1, 2)).min() > 1e-4  # every sample's chunk moves with its state
     state = s1.clone().requires_grad_()
-    _, t = h.draw_noise_and_time(B)  # (B,), or (B, 2) = (t, r) for meanflow
+    _, t = h.draw_noise_and_time(B)  # (B,), or (B, 2): (t, r) for meanflow, (t, dt) for maniflow
     h.compute_loss(f, torch.randn(B, H, A), state, noise=noise, time=t)["loss"].backward()
     assert state.grad.abs().sum(dim=1).min() > 0
 

@@ -80,7 +80,7 @@ def test_tables_comparisons_and_plots(tmp_path):
 def test_presets_and_bad_preset():
     full, quick = preset("full"), preset("quick")
     assert [s.name for s in full.suites] == ["metaworld", "libero_object"] and full.steps == (1, 2, 4, 10)
-    assert quick.heads == full.heads == ("pi", "groot", "flow_inn", "meanflow", "diffusion", "l1")
+    assert quick.heads == full.heads == ("pi", "groot", "flow_inn", "maniflow", "meanflow", "diffusion", "l1")
     assert all(s.first_episode >= 10 for s in full.suites)
     assert head_steps("pi", full.steps) == (1, 2, 4, 10) and head_steps("l1", full.steps) == (1,)
     with pytest.raises(ValueError, match="unknown eval-matrix preset 'ful'"):
@@ -106,7 +106,7 @@ def test_tiny_matrix_end_to_end_and_reuse(tmp_path, capsys, monkeypatch):
     out, runs = tmp_path / "results", "runs"
     rows = run_matrix(cfg, out, runs=runs, progress=False)
     assert sorted((r["head"], r["num_steps"]) for r in rows) == sorted(
-        [(h, n) for h in ("pi", "groot", "flow_inn", "meanflow", "diffusion") for n in (1, 2)] + [("l1", 1)]
+        [(h, n) for h in ("pi", "groot", "flow_inn", "maniflow", "meanflow", "diffusion") for n in (1, 2)] + [("l1", 1)]
     )
     assert all(r["episodes"] == 1 and r["errors"] == 0 and r["latency_ms_mean"] > 0 for r in rows)
     assert all(0 < r["backbone_share"] < 1 for r in rows)
@@ -114,7 +114,7 @@ def test_tiny_matrix_end_to_end_and_reuse(tmp_path, capsys, monkeypatch):
     assert [r["episode"] for r in recs] == [3, 3] and all(r["env_steps"] == 6 for r in recs)
     assert not recs[0]["checkpoint"].startswith("/")  # inside the working folder: recorded relative
     manifest = json.loads((out / "matrix.json").read_text())
-    assert set(manifest["jobs"]) == {f"mw/{h}" for h in ("pi", "groot", "flow_inn", "meanflow", "diffusion", "l1")}
+    assert set(manifest["jobs"]) == {f"mw/{h}" for h in cfg.heads} and "mw/maniflow" in manifest["jobs"]
     assert manifest["wall_s"]["total"] > 0
     assert (out / "logs" / "train_mw_groot.log").read_text().count("final loss") == 1
     assert (out / "success_vs_steps.png").read_bytes()[:8] == PNG_MAGIC

@@ -223,7 +223,7 @@ def test_python_api_observations(policy):
 
 def test_bad_configs_and_checkpoints(policy, tmp_path):
     with pytest.raises(
-        ValueError, match="unknown head 'act'.*known heads: diffusion, flow_inn, groot, l1, meanflow, pi"
+        ValueError, match="unknown head 'act'.*known heads: diffusion, flow_inn, groot, l1, maniflow, meanflow, pi"
     ):
         VLAPolicy(PolicyConfig(head="act"))
     with pytest.raises(ValueError, match="n_action_steps"):

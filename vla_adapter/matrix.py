@@ -40,6 +40,7 @@ HEADS = (
     "pi",
     "groot",
     "flow_inn",
+    "maniflow",
     "meanflow",
     "diffusion",
     "l1",

@@ -99,6 +99,7 @@ CPU_HEAD_OPTIONS = {
     "flow_inn": {"velocity": _DIT, "inn_hidden": 128},
     "groot": _DIT,
     "l1": {"network_options": _DIT},  # the same DiT as a one-pass regressor
+    "maniflow": {"velocity": _DIT},  # the same DiT for the step velocity v(x, t, dt)
     "meanflow": {"velocity": _DIT},  # the same DiT for the mean velocity (continuous time: heads/meanflow.py)
     "diffusion": {"network_options": _DIT},  # the same DiT predicting the noise
     # pi0.5's time conditioning (adaptive norms): on a state-only conditional problem pi0's time-into-the-action-

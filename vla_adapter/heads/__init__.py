@@ -1,6 +1,6 @@
 """Action heads, registered by name: ``make_head(name, ...)`` with name one of ``HEADS`` (``vla-adapter heads``)."""
 
-from vla_adapter.heads import diffusion, flow_inn, groot, l1, meanflow, pi  # noqa: F401  (registers the heads)
+from vla_adapter.heads import diffusion, flow_inn, groot, l1, maniflow, meanflow, pi  # noqa: F401  (registers the heads)
 from vla_adapter.heads.base import (
     HEADS,
     ActionHead,
@@ -16,6 +16,7 @@ from vla_adapter.heads.flow_inn import FlowINNHead, FlowINNHeadConfig
 from vla_adapter.heads.groot import GrootHead, GrootHeadConfig
 from vla_adapter.heads.inn import AdditiveCouplingINN
 from vla_adapter.heads.l1 import L1Head, L1HeadConfig
+from vla_adapter.heads.maniflow import ManiFlowHead, ManiFlowHeadConfig
 from vla_adapter.heads.meanflow import MeanFlowHead, MeanFlowHeadConfig
 from vla_adapter.heads.pi import PiHead, PiHeadConfig
 
@@ -35,6 +36,8 @@ __all__ = [
     "HeadConfig",
     "L1Head",
     "L1HeadConfig",
+    "ManiFlowHead",
+    "ManiFlowHeadConfig",
     "MeanFlowHead",
     "MeanFlowHeadConfig",
     "PiHead",

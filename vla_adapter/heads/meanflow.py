@@ -61,14 +61,16 @@ class MeanFlowHeadConfig(FlowHeadConfig):
         check_choice(self, "velocity_net", VELOCITY_NETS)
         if not 0 <= self.interval_fraction <= 1:
             raise ValueError(f"MeanFlowHeadConfig.interval_fraction must be in [0, 1], got {self.interval_fraction}")
+        what = type(self).__name__
         if self.zero_noise or not self.time_embedding:
-            raise ValueError("MeanFlowHeadConfig needs Gaussian noise and the time embedding (zero_noise=False, "
-                             "time_embedding=True): its target differentiates in t")  # fmt: skip
+            raise ValueError(f"{what} needs Gaussian noise and the time embedding (zero_noise=False, "
+                             "time_embedding=True): its target follows the noise-to-data path in t")  # fmt: skip
         net = self.velocity_config()  # validates the nested options now, with the network's own messages
         if self.velocity_net == "groot" and net.num_time_buckets:
-            raise ValueError("meanflow's DiT needs continuous time (num_time_buckets=0): a floor has no derivative")
+            raise ValueError(f"{what}: the DiT needs continuous time (num_time_buckets=0): a floor has no derivative")
         if self.velocity_net == "pi" and net.time_conditioning != "adanorm":
-            raise ValueError("meanflow's Pi-style network needs time_conditioning='adanorm' (r joins its norms)")
+            raise ValueError(f"{what}: the Pi-style network needs time_conditioning='adanorm' (the second time "
+                             "joins its norms)")  # fmt: skip
 
     def velocity_config(self):
         defaults = {"num_time_buckets": 0} if self.velocity_net == "groot" else {"time_conditioning": "adanorm"}
