@@ -26,6 +26,10 @@ def test_bench_reports_every_head_and_step_count():
     }
     table = format_table(result)
     assert "| flow_inn | 1 (default) |" in table and "flow_inn@1 / pi@10" in table
+    assert "| pi | 10 (default) |" in table and "| 1.00x |" in table  # pi@10 against itself
+    parts = result["flow_inn_parts"]
+    assert all(parts[k] > 0 for k in ("encode_ms", "step_ms", "adapter_ms")) and "INN adapter" in table
+    assert run_bench(heads=["l1"], steps=(1,), repeats=1, warmup=0, image_size=32)["flow_inn_parts"] is None
 
 
 @pytest.mark.slow

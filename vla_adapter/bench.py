@@ -88,6 +88,7 @@ def run_bench(
                 "head": name, "num_steps": n, "default_steps": head.config.num_steps, "head_params": params,
                 "head_ms": med, "head_p95_ms": _p95(ms), "chunk_ms": bb + med, "head_share": med / (bb + med),
             })  # fmt: skip
+    parts = _flow_inn_parts(heads, features, state, repeats, warmup, sync, device, head_dtype, backbone, head_options)
     return {
         "device": torch.cuda.get_device_name() if str(device).startswith("cuda") else "cpu",
         "threads": torch.get_num_threads(),
@@ -96,6 +97,32 @@ def run_bench(
         "backbone_ms": {"median": bb, "p95": _p95(backbone_ms)},
         "rows": rows,
         "ratios": ratios(rows),
+        "flow_inn_parts": parts,
+    }
+
+
+def _flow_inn_parts(heads, features, state, repeats, warmup, sync, device, dtype, backbone, head_options):
+    """flow_inn@1's head time taken apart, timed here: its velocity network's context (once per chunk), one
+    velocity step, and the INN adapter with its sphere projection. None when flow_inn is not benchmarked."""
+    from vla_adapter.heads import make_head
+
+    if heads is not None and "flow_inn" not in heads:
+        return None
+    head = make_head(
+        "flow_inn", action_dim=7, horizon=8, feature_dim=backbone.hidden_size, state_dim=8,
+        num_taps=len(backbone.layers), **(head_options or {}).get("flow_inn", {}),
+    ).to(device=device, dtype=dtype).eval()  # fmt: skip
+    ctx = head.encode(features, state)
+    x = torch.randn(features.hidden.shape[0], 8, 7, generator=torch.Generator().manual_seed(1)).to(features.hidden)
+    t = torch.zeros(x.shape[0], device=x.device, dtype=x.dtype)
+
+    def median(fn):
+        return statistics.median(_timed(fn, repeats, warmup, sync))
+
+    return {
+        "encode_ms": median(lambda: head.encode(features, state)),
+        "step_ms": median(lambda: head.velocity(x, t, ctx)),
+        "adapter_ms": median(lambda: head.finish(x, ctx)),
     }
 
 
@@ -116,17 +143,28 @@ def format_table(result: dict) -> str:
         f"device {result['device']} ({result['threads']} threads), batch {result['batch']}, "
         f"{result['tokens']} backbone tokens; backbone {result['backbone_ms']['median']:.1f} ms "
         f"(p95 {result['backbone_ms']['p95']:.1f}) once per chunk",
-        "| head | steps | head ms (p95) | chunk ms | head share |",
-        "|---|---|---|---|---|",
+        "| head | steps | head ms (p95) | head / pi@10 | chunk ms | head share |",
+        "|---|---|---|---|---|---|",
     ]
+    pi10 = next((r["head_ms"] for r in result["rows"] if (r["head"], r["num_steps"]) == ("pi", 10)), None)
     for r in result["rows"]:
         mark = " (default)" if r["num_steps"] == r["default_steps"] else ""
+        vs_pi = f"{r['head_ms'] / pi10:.2f}x" if pi10 else "-"
         lines.append(
-            f"| {r['head']} | {r['num_steps']}{mark} | {r['head_ms']:.1f} ({r['head_p95_ms']:.1f}) | "
+            f"| {r['head']} | {r['num_steps']}{mark} | {r['head_ms']:.1f} ({r['head_p95_ms']:.1f}) | {vs_pi} | "
             f"{r['chunk_ms']:.1f} | {100 * r['head_share']:.0f}% |"
         )
     for k, v in result["ratios"].items():
         lines.append(f"{k}: {v:.2f}x the chunk latency")
+    parts = result.get("flow_inn_parts")
+    one = next((r["head_ms"] for r in result["rows"] if (r["head"], r["num_steps"]) == ("flow_inn", 1)), None)
+    if parts and one is not None:
+        total = parts["encode_ms"] + parts["step_ms"] + parts["adapter_ms"]
+        lines.append(
+            f"flow_inn@1 head {one:.1f} ms against its parts timed alone: velocity network context "
+            f"{parts['encode_ms']:.1f} + one step {parts['step_ms']:.1f} + INN adapter {parts['adapter_ms']:.1f} "
+            f"= {total:.1f} ms"
+        )
     return "\n".join(lines)
 
 
