@@ -74,3 +74,43 @@ def test_metaworld_without_camera(tmp_path):
     generate("metaworld:reach-v3", 1, tmp_path / "mw", resolution=0, fast_render=True, progress=False)
     ds = LeRobotDataset(tmp_path / "mw")
     assert ds.map.cameras == {} and ds[0]["observation.state"].shape == (39,)
+
+
+def _straight_to_goal(obs: np.ndarray) -> np.ndarray:
+    """The average of the two detours: straight at the goal."""
+    move = 10.0 * (obs[-3:] - obs[:3])
+    return np.array([*(move / max(1.0, np.abs(move).max())), 0.0], dtype=np.float32)
+
+
+def test_reach_around_needs_a_side_and_its_expert_takes_either():
+    """Both sides' expert succeeds; going straight (what averaging the sides gives) enters the column and fails
+    the episode even though it reaches the goal; the multimodal expert's side is a reproducible coin per
+    episode, the unimodal one's always the left."""
+    env = MetaWorldEnv("reach-around-v3", multimodal=True)
+    sides = set()
+    for ep in range(6):
+        env.reset(ep)
+        done = False
+        while not done and env.elapsed_steps < env.max_steps:
+            _, _, done, _ = env.step(env.expert_action(), render=False)
+        assert done and not env.failed
+        sides.add(env.mode)
+        env.reset(ep)
+        for _ in range(80):
+            _, _, done, info = env.step(_straight_to_goal(env.raw_obs), render=False)
+            assert not done
+        assert env.failed and info["success"]  # at the goal, but through the column
+    assert sides == {"left", "right"}
+    env = MetaWorldEnv("reach-around-v3")
+    assert {env.reset(e) is not None and env.mode for e in range(6)} == {"left"}  # without multimodal
+
+
+def test_multimodal_generation_records_each_episodes_side(tmp_path):
+    gen = generate("metaworld:reach-around-v3", 6, tmp_path / "mm", resolution=0, progress=False, multimodal=True)
+    eps = [json.loads(line) for line in (tmp_path / "mm" / "meta" / "episodes.jsonl").read_text().splitlines()]
+    modes = [e["mode"] for e in eps]
+    assert set(modes) == {"left", "right"} and gen["args"]["multimodal"] is True
+    assert gen["tasks"]["reach-around-v3"]["kept_modes"] == {m: modes.count(m) for m in set(modes)}
+    with pytest.raises(ValueError, match="--multimodal: no task of metaworld:reach-v3 has two strategies"):
+        generate("metaworld:reach-v3", 1, tmp_path / "no", resolution=0, progress=False, multimodal=True)
+    assert not (tmp_path / "no").exists()

@@ -36,7 +36,7 @@ def _generate(args) -> int:
     tasks = _int_list(args.tasks, "--tasks")
     gen = generate(
         args.suite, args.episodes_per_task, args.out, tasks=tasks, resolution=args.resolution, seed=args.seed,
-        noise=args.noise, max_attempts=args.max_attempts, fast_render=args.fast_render,
+        noise=args.noise, max_attempts=args.max_attempts, fast_render=args.fast_render, multimodal=args.multimodal,
         cameras=[f"observation.images.{c}" for c in args.cameras.split(",") if c] if args.cameras else None,
     )  # fmt: skip
     for task, rec in gen["tasks"].items():
@@ -184,6 +184,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-attempts", type=int, default=None, help="attempts per task (default 3 * episodes + 5)")
     p.add_argument("--fast-render", action="store_true", help="no MSAA/shadows/reflections: faster, pixels differ")
     p.add_argument("--cameras", default=None, help="LIBERO: cameras to store, e.g. image (default: image,wrist_image)")
+    p.add_argument(
+        "--multimodal",
+        action="store_true",
+        help="experts with two strategies (metaworld:reach-around-v3) pick one per episode (else the first)",
+    )
     p.set_defaults(func=_generate)
     p = sub.add_parser("eval", help="closed-loop success and latency of a checkpoint at several step counts")
     p.add_argument(

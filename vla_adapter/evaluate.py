@@ -228,6 +228,8 @@ def run_episode(policy, env, episode: int, num_steps: int, max_steps: int, appen
         render = video_frames is not None or (steps + 1) % cfg.n_action_steps == 0
         obs, _, success, _ = env.step(action, render=render)
         steps += 1
+        if getattr(env, "failed", False):  # lost for good (a detour task's column entered): no need to go on
+            break
     return {
         "success": bool(success),
         "env_steps": steps,

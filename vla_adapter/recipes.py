@@ -45,6 +45,7 @@ class DataConfig:
     # slightly; the evaluator must render the same way)
     noise: float = 0.0  # embedded default: std of noise on the executed actions (LIBERO: on the motion only); the
     # expert's own action is recorded, DART-style, so the data show how to recover from drift
+    multimodal: bool = False  # embedded default: two-strategy experts pick one per episode (generate --multimodal)
     cache_dir: str = ".cache/datasets"  # embedded default: where generated data live (relative = the project's)
     # append the privileged object state to observation.state (see README): True, False, or None = where the
     # data have it (the embedded default's generated data do; a published dataset does not: trained without)
@@ -71,6 +72,8 @@ class DataConfig:
         name += render
         if self.noise:
             name += f"_n{self.noise:g}"
+        if self.multimodal:
+            name += "_mm"
         if seed:
             name += f"_g{seed}"
         if self.suite.startswith("libero"):
@@ -346,7 +349,7 @@ def load_data(cfg: RecipeConfig):
         with PartialState().main_process_first():
             generate(data.suite, data.episodes_per_task, root, tasks=data.tasks, resolution=data.resolution,
                      seed=pol.seed, fast_render=data.fast_render, progress=PartialState().is_main_process,
-                     cameras=cameras, noise=data.noise)  # fmt: skip
+                     cameras=cameras, noise=data.noise, multimodal=data.multimodal)  # fmt: skip
     ds = LeRobotDataset(root)
     has_object_state = OBJECT_STATE in ds.features
     if data.append_object_state and not has_object_state:

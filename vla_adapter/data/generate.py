@@ -200,8 +200,13 @@ def generate(
     fast_render: bool = False,
     progress: bool = True,
     cameras: list[str] | None = None,
+    multimodal: bool = False,
 ) -> dict:
-    """Writes (or continues) the dataset at ``out``; returns the content of meta/generation.json."""
+    """Writes (or continues) the dataset at ``out``; returns the content of meta/generation.json.
+
+    ``multimodal``: the experts of tasks with two strategies (the detour tasks, ``envs.metaworld.DETOUR_TASKS``)
+    choose one at random per episode, recorded as the episode's ``mode`` (episodes.jsonl) and counted per task in
+    generation.json; without it they always take the first."""
     if episodes_per_task < 1:
         raise ValueError(f"--episodes-per-task must be >= 1, got {episodes_per_task}")
     if resolution < 0:
@@ -211,6 +216,12 @@ def generate(
     if max_attempts is not None and max_attempts < 1:
         raise ValueError(f"--max-attempts must be >= 1, got {max_attempts}")
     kind, task_list = parse_suite(suite, tasks)  # before any heavy work
+    if multimodal:
+        from vla_adapter.envs.metaworld import DETOUR_TASKS
+
+        if kind != "metaworld" or not set(task_list) & set(DETOUR_TASKS):
+            raise ValueError(f"--multimodal: no task of {suite} has two strategies; those that do: "
+                             f"{', '.join('metaworld:' + t for t in DETOUR_TASKS)}")  # fmt: skip
     if kind == "libero" and not resolution:
         raise ValueError("LIBERO datasets need cameras: --resolution must be > 0")
     max_attempts = max_attempts or 3 * episodes_per_task + 5
@@ -229,6 +240,8 @@ def generate(
     args = {"suite": suite, "resolution": resolution, "seed": seed, "noise": noise}
     if kind == "metaworld" and noise:  # older noisy Meta-World datasets recorded the noisy action: refused
         args["noise_recorded"] = "expert"
+    if multimodal:  # (datasets without it keep their old args)
+        args["multimodal"] = True
     if kind == "libero" and cameras != check_cameras(None):  # (datasets with both cameras keep their old args)
         args["cameras"] = cameras
     old = dict(gen.get("args", {}))
@@ -262,6 +275,9 @@ def generate(
             writer.add_episode(frames, rec["instruction"], extra={**meta, "success": True})
             kept[key].append(meta)
             bar.update(1)
+            if "mode" in meta:
+                modes = rec.setdefault("kept_modes", {})
+                modes[meta["mode"]] = modes.get(meta["mode"], 0) + 1
         rec["attempts"] = meta["attempt"] + 1
         rec["successes"] += int(success)
         rec["success_rate"] = rec["successes"] / rec["attempts"]
@@ -314,7 +330,8 @@ def generate(
         for task in pending:
             rec = per_task[str(task)]
             t0 = time.perf_counter()
-            env = MetaWorldEnv(task, seed=seed, resolution=resolution or None, fast_render=fast_render)
+            env = MetaWorldEnv(task, seed=seed, resolution=resolution or None, fast_render=fast_render,
+                               multimodal=multimodal)  # fmt: skip
             rec["instruction"] = instruction(task)
             while len(kept[str(task)]) < episodes_per_task and rec["attempts"] < max_attempts:
                 attempt = rec["attempts"]
@@ -322,6 +339,8 @@ def generate(
                 noise_seed = seed * 100_003 + attempt
                 frames, success, _ = rollout_metaworld(env, attempt, noise, noise_seed)
                 meta = {"task_id": task, "attempt": attempt, "variation": attempt % 50, "noise_seed": noise_seed}
+                if env.mode is not None:
+                    meta["mode"] = env.mode
                 record(task, meta, frames, success, time.perf_counter() - t0)
                 t0 = time.perf_counter()
             env.close()

@@ -34,6 +34,18 @@ INSTRUCTIONS = {
 }
 
 
+# Tasks of our own on a benchmark task's scene, where the number of inference steps matters: the straight path
+# is forbidden, so an expert must choose a side and a head that averages the demonstrated sides fails.
+# reach-around-v3: reach-v3 with a virtual column (not drawn) of PILLAR_RADIUS around the midpoint, in the
+# horizontal plane, of the hand's start and the goal (both in the state, so the column is too); entering it
+# fails the episode. Its expert passes the column on one side, through a via-point DETOUR from the straight
+# line: always on the left, or (``multimodal``) left or right at random per episode.
+DETOUR_TASKS = {"reach-around-v3": "reach-v3"}
+INSTRUCTIONS["reach-around-v3"] = "reach to the goal position around the pillar"
+PILLAR_RADIUS, DETOUR = 0.03, 0.07  # m; the straight reaches are 0.2-0.32 m long in the horizontal plane
+MODES = ("left", "right")
+
+
 def instruction(task: str) -> str:
     return INSTRUCTIONS.get(task, task.removesuffix("-v3").replace("-", " "))
 
@@ -42,7 +54,12 @@ def known_tasks() -> list[str]:
     rendering_defaults()  # before mujoco is imported
     from metaworld.policies import ENV_POLICY_MAP
 
-    return sorted(ENV_POLICY_MAP)
+    return sorted([*ENV_POLICY_MAP, *DETOUR_TASKS])
+
+
+def episode_mode(seed: int, episode: int) -> str:
+    """The side a multimodal expert takes in ``episode`` (a fair coin, reproducible per (seed, episode))."""
+    return MODES[int(np.random.default_rng([seed, episode, 2]).integers(2))]
 
 
 def check_tasks(tasks: list[str]) -> list[str]:
@@ -62,38 +79,56 @@ def flip(img: np.ndarray) -> np.ndarray:
 class MetaWorldEnv:
     """One Meta-World MT1 task; ``reset(episode)`` sets one of the benchmark's goal/object positions."""
 
-    def __init__(self, task: str, seed: int = 0, resolution: int | None = None, fast_render: bool = False):
-        """``fast_render``: no MSAA and no shadows (about 3x faster on software GL; pixels differ slightly)."""
+    def __init__(self, task: str, seed: int = 0, resolution: int | None = None, fast_render: bool = False,
+                 multimodal: bool = False):  # fmt: skip
+        """``fast_render``: no MSAA and no shadows (about 3x faster on software GL; pixels differ slightly).
+        ``multimodal``: a detour task's expert picks its side per episode (``episode_mode``), else the left."""
         check_tasks([task])
         import metaworld
         from metaworld.policies import ENV_POLICY_MAP
 
-        self.task, self.resolution = task, resolution
+        self.task, self.resolution, self.seed, self.multimodal = task, resolution, seed, multimodal
+        scene = DETOUR_TASKS.get(task, task)
         # The MT1 benchmark's 50 goal/object positions, chosen explicitly per episode (reset(episode)):
         # gymnasium's Meta-World/MT1 samples one *before* seeding, so its episodes cannot be reproduced.
-        benchmark = metaworld.MT1(task, seed=seed)
+        benchmark = metaworld.MT1(scene, seed=seed)
         self.variations = list(benchmark.train_tasks)
         kwargs = {"render_mode": "rgb_array", "camera_name": CAMERA, "width": resolution, "height": resolution}
-        self.env = benchmark.train_classes[task](**(kwargs if resolution else {}))
+        self.env = benchmark.train_classes[scene](**(kwargs if resolution else {}))
         if fast_render:  # read when the renderer's context is made, at the first render
             model = self.env.model
             model.vis.quality.offsamples = 0
             model.light_castshadow[:] = 0
-        self.expert = ENV_POLICY_MAP[task]()
+        self.expert = None if task in DETOUR_TASKS else ENV_POLICY_MAP[task]()
         self.max_steps = int(self.env.max_path_length)
         self.fps = round(1.0 / self.env.dt)
         self.raw_obs = None
+        self.mode, self.failed = None, False  # detour tasks: this episode's side; the column was entered
 
     def reset(self, episode: int) -> dict:
         """Episode ``episode``: the benchmark's positions number ``episode`` mod 50, reproducibly."""
         self.env.set_task(self.variations[episode % len(self.variations)])
         self.raw_obs, _ = self.env.reset(seed=episode)
+        if self.task in DETOUR_TASKS:
+            hand, goal = self.raw_obs[:3], self.raw_obs[-3:]
+            self.pillar = (hand[:2] + goal[:2]) / 2
+            self.mode = episode_mode(self.seed, episode) if self.multimodal else MODES[0]
+            line = (goal[:2] - hand[:2]) / np.linalg.norm(goal[:2] - hand[:2])
+            left = np.array([-line[1], line[0]])  # the straight line turned by +90 degrees
+            side = left if self.mode == "left" else -left
+            self.via = np.array([*(self.pillar + DETOUR * side), (hand[2] + goal[2]) / 2])
+            self.passed_via, self.failed = False, False
         return self.observation()
 
     def step(self, action, render: bool = True) -> tuple[dict, float, bool, dict]:
-        """``done`` is the benchmark's own ``info["success"]``; ``render=False`` skips the camera."""
+        """``done`` is the benchmark's own ``info["success"]`` (on a detour task: and the column never entered;
+        once it is, ``failed`` is set and the episode cannot succeed); ``render=False`` skips the camera."""
         self.raw_obs, reward, terminated, truncated, info = self.env.step(np.asarray(action, dtype=np.float32))
-        return self.observation(render), float(reward), bool(info.get("success", 0.0)), info
+        success = bool(info.get("success", 0.0))
+        if self.task in DETOUR_TASKS:
+            self.failed = self.failed or bool(np.linalg.norm(self.raw_obs[:2] - self.pillar) < PILLAR_RADIUS)
+            success = success and not self.failed
+        return self.observation(render), float(reward), success, info
 
     @property
     def elapsed_steps(self) -> int:
@@ -101,7 +136,14 @@ class MetaWorldEnv:
         return int(self.env.curr_path_length)
 
     def expert_action(self) -> np.ndarray:
-        return np.asarray(self.expert.get_action(self.raw_obs), dtype=np.float32)
+        if self.expert is not None:
+            return np.asarray(self.expert.get_action(self.raw_obs), dtype=np.float32)
+        hand = self.raw_obs[:3]  # a detour task: to the via-point, then to the goal, in straight lines
+        self.passed_via = self.passed_via or bool(np.linalg.norm(hand[:2] - self.via[:2]) < 0.015)
+        target = self.raw_obs[-3:] if self.passed_via else self.via
+        move = 10.0 * (target - hand)
+        move /= max(1.0, float(np.abs(move).max()))  # saturated, but along the straight line to the target
+        return np.array([*move, 0.0], dtype=np.float32)
 
     def observation(self, render: bool = True) -> dict:
         obs = {"observation.state": np.asarray(self.raw_obs, dtype=np.float32), "task": instruction(self.task)}
