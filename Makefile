@@ -11,7 +11,7 @@ export MESA_SHADER_CACHE_DIR := $(CURDIR)/.cache/mesa
 export MUJOCO_GL ?= egl
 export TOKENIZERS_PARALLELISM := false
 
-.PHONY: install test test-fast lint format clean demo bench eval eval-quick
+.PHONY: install test test-slow test-all lint format clean demo bench eval eval-quick eval-multimodal
 
 install: $(STAMP)
 
@@ -46,13 +46,15 @@ bench: install
 	$(VENV)/bin/vla-adapter bench $(ARGS)
 	$(PY) eval/video_decode.py
 
-# The full suite (what CI runs).
+# The test suite without the slow end-to-end checks (the ten slowest tests are listed at the end).
 test: install
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -m "not slow" --durations=10
 
-# The inner loop: skips the slow end-to-end checks.
-test-fast: install
-	$(PY) -m pytest -q -m "not slow"
+# The slow end-to-end checks (whole recipes, the tiny matrix, served policies); CI runs them after make test.
+test-slow: install
+	$(PY) -m pytest -q -m slow --durations=10
+
+test-all: test test-slow
 
 lint: install
 	$(VENV)/bin/ruff check .
