@@ -40,6 +40,11 @@ eval: install
 eval-quick: install
 	$(VENV)/bin/vla-adapter eval-matrix --preset quick $(HEADS_FLAG) $(ARGS)
 
+# Two-strategy demonstrations (metaworld:reach-around-v3, the column passed left or right) against one-strategy
+# ones: which heads keep the modes apart at each step count. eval/results/multimodal/.
+eval-multimodal: install
+	$(VENV)/bin/vla-adapter eval-matrix --preset multimodal $(HEADS_FLAG) $(ARGS)
+
 # Per-chunk latency of each head at steps 1, 2, 4, 10 behind the same tiny backbone, with ratios; then random-access
 # frame reads from a many-episode MP4 (video datasets).
 bench: install

@@ -93,7 +93,7 @@ def test_reach_around_needs_a_side_and_its_expert_takes_either():
         done = False
         while not done and env.elapsed_steps < env.max_steps:
             _, _, done, _ = env.step(env.expert_action(), render=False)
-        assert done and not env.failed
+        assert done and not env.failed and env.passed_side == env.mode
         sides.add(env.mode)
         env.reset(ep)
         for _ in range(80):

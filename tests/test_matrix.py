@@ -175,3 +175,25 @@ def test_a_subset_run_keeps_the_other_suites_jobs_in_the_manifest(tmp_path):
     write_manifest(full, tmp_path, tmp_path / "runs", {("metaworld", "l1"): {"train_s": 1.0}}, {"total": 2.0})
     m = json.loads((tmp_path / "matrix.json").read_text())
     assert set(m["jobs"]) == {"metaworld/l1"} and m["earlier_runs"] == []
+
+
+@pytest.mark.slow
+def test_a_detour_suite_reports_the_sides_taken(tmp_path, monkeypatch):
+    """The multimodal preset's suites train on reach-around-v3 demonstrations of both sides; the summary counts
+    the sides each head's episodes took (a 2-step l1 checkpoint here: the machinery, not the numbers)."""
+    monkeypatch.chdir(tmp_path)
+    mm = preset("multimodal")
+    assert [s.name for s in mm.suites] == ["reach_around", "reach_around_left"]
+    assert mm.suites[0].overrides["data.multimodal"] is True and "data.multimodal" not in mm.suites[1].overrides
+    overrides = {
+        **mm.suites[0].overrides, "data.episodes_per_task": 2, "data.resolution": 32, "data.noise": 0.0,
+        "data.cache_dir": str(tmp_path / "data"), "train.max_steps": 2, "train.batch_size": 2,
+        "train.save_every": 2, "train.warmup_steps": 1, "policy.image_size": 32,
+    }  # fmt: skip
+    spec = dataclasses.replace(mm.suites[0], overrides=overrides, episodes_per_task=2, max_steps=40)
+    out = tmp_path / "results"
+    run_matrix(MatrixConfig(suites=[spec], heads=("l1",), workers=1), out, runs="runs", progress=False)
+    recs = [json.loads(x) for x in (out / "reach_around" / "l1" / EPISODES_FILE).read_text().splitlines()]
+    assert len(recs) == 2 and all(r["side"] in ("left", "right", None) for r in recs)
+    summary = (out / "summary.md").read_text()
+    assert "## Sides taken (detour tasks)" in summary and "| reach_around | l1@1 |" in summary

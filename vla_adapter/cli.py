@@ -240,7 +240,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.set_defaults(func=_serve)
     p = sub.add_parser("eval-matrix", help="make eval: train (or reuse) every head, evaluate at each step count")
-    p.add_argument("--preset", default="full", help="full (make eval, ~60 min on 2 cores) or quick (small)")
+    p.add_argument("--preset", default="full", help="full (make eval), quick (small) or multimodal (two-strategy "
+                   "demonstrations: make eval-multimodal)")  # fmt: skip
     p.add_argument("--out", default=None, help="results folder (default eval/results, quick: eval/results/quick)")
     p.add_argument(
         "--runs",

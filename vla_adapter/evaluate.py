@@ -230,8 +230,10 @@ def run_episode(policy, env, episode: int, num_steps: int, max_steps: int, appen
         steps += 1
         if getattr(env, "failed", False):  # lost for good (a detour task's column entered): no need to go on
             break
+    side = {"side": env.passed_side} if hasattr(env, "passed_side") else {}  # a detour task: the side it took
     return {
         "success": bool(success),
+        **side,
         "env_steps": steps,
         "sim_steps": env.elapsed_steps,
         "policy_ms_per_chunk": [round(ms, 3) for ms in chunk_ms],

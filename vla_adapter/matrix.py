@@ -112,7 +112,19 @@ def preset(name: str) -> MatrixConfig:
                 )
             ]
         )  # fmt: skip
-    raise ValueError(f"unknown eval-matrix preset {name!r}; presets: full, quick")
+    if name == "multimodal":  # make eval-multimodal: a task where averaging the demonstrated strategies fails
+        data = {"data.suite": "metaworld:reach-around-v3", "data.episodes_per_task": 20, "train.max_steps": 3000}
+        return MatrixConfig(
+            suites=[
+                # the expert passes the column left or right at random per episode: a head must pick a side
+                SuiteSpec("reach_around", "metaworld", {**data, "data.multimodal": True},
+                          eval_suite="metaworld:reach-around-v3", episodes_per_task=25),
+                # the control: always on the left, so a failure above is the modes', not the task's
+                SuiteSpec("reach_around_left", "metaworld", data, eval_suite="metaworld:reach-around-v3",
+                          episodes_per_task=25),
+            ]
+        )  # fmt: skip
+    raise ValueError(f"unknown eval-matrix preset {name!r}; presets: full, quick, multimodal")
 
 
 def head_steps(head: str, steps: tuple) -> tuple:
@@ -390,6 +402,7 @@ def write_results(cfg: MatrixConfig, out: Path) -> list[dict]:
     )
     comparisons = compare(rows)
     body = header + text + "\n## Set-up\n\n" + setup + "\n\n## Successes per task\n\n" + per_task(cfg, out)
+    body += sides_taken(cfg, out)
     body += "\n## What the intervals allow\n\n"
     body += ("\n".join(comparisons) if comparisons else "- nothing to compare yet") + "\n"
     body += "\nThe paper's own numbers (not measured here): [paper_tables.md](paper_tables.md).\n"
@@ -423,6 +436,30 @@ def per_task(cfg: MatrixConfig, out: Path) -> str:
             lines.append(f"| {t} | " + " | ".join(row) + " |")
         parts.append("\n".join(lines) + "\n")
     return "\n".join(parts)
+
+
+def sides_taken(cfg: MatrixConfig, out: Path) -> str:
+    """Detour tasks (reach-around-v3): per head@steps, the episodes that passed the column on the left / on the
+    right / entered it. A head that keeps the demonstrated modes apart passes on both sides (when both were
+    demonstrated) and never enters; one that averages them goes straight through. '' when no episode records a
+    side."""
+    from vla_adapter.evaluate import read_episodes
+
+    lines = []
+    for s in cfg.suites:
+        for h in reported_heads(cfg, out):
+            cells: dict[int, list] = {}
+            for r in read_episodes(out / s.name / h):
+                if "side" in r:
+                    cells.setdefault(r["num_steps"], []).append(r)
+            for n, rs in sorted(cells.items()):
+                entered = sum(1 for r in rs if not r["success"])
+                left = sum(1 for r in rs if r["success"] and r["side"] == "left")
+                lines.append(f"| {s.name} | {h}@{n} | {left} | {len(rs) - entered - left} | {entered} | {len(rs)} |")
+    if not lines:
+        return ""
+    head = "\n## Sides taken (detour tasks)\n\n| suite | head@steps | left, succeeded | right, succeeded | failed | "
+    return head + "episodes |\n|---|---|---:|---:|---:|---:|\n" + "\n".join(lines) + "\n"
 
 
 def plot(rows: list[dict], out: Path, heads: tuple = HEADS) -> list[Path]:

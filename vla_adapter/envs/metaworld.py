@@ -114,10 +114,10 @@ class MetaWorldEnv:
             self.pillar = (hand[:2] + goal[:2]) / 2
             self.mode = episode_mode(self.seed, episode) if self.multimodal else MODES[0]
             line = (goal[:2] - hand[:2]) / np.linalg.norm(goal[:2] - hand[:2])
-            left = np.array([-line[1], line[0]])  # the straight line turned by +90 degrees
-            side = left if self.mode == "left" else -left
+            self.line, self.left = line, np.array([-line[1], line[0]])  # the left: the line turned by +90 degrees
+            side = self.left if self.mode == "left" else -self.left
             self.via = np.array([*(self.pillar + DETOUR * side), (hand[2] + goal[2]) / 2])
-            self.passed_via, self.failed = False, False
+            self.passed_via, self.failed, self.passed_side = False, False, None
         return self.observation()
 
     def step(self, action, render: bool = True) -> tuple[dict, float, bool, dict]:
@@ -126,7 +126,10 @@ class MetaWorldEnv:
         self.raw_obs, reward, terminated, truncated, info = self.env.step(np.asarray(action, dtype=np.float32))
         success = bool(info.get("success", 0.0))
         if self.task in DETOUR_TASKS:
-            self.failed = self.failed or bool(np.linalg.norm(self.raw_obs[:2] - self.pillar) < PILLAR_RADIUS)
+            offset = self.raw_obs[:2] - self.pillar
+            self.failed = self.failed or bool(np.linalg.norm(offset) < PILLAR_RADIUS)
+            if self.passed_side is None and offset @ self.line >= 0:  # level with the column: on which side?
+                self.passed_side = MODES[0] if offset @ self.left >= 0 else MODES[1]
             success = success and not self.failed
         return self.observation(render), float(reward), success, info
 
