@@ -197,3 +197,4 @@ def test_a_detour_suite_reports_the_sides_taken(tmp_path, monkeypatch):
     assert len(recs) == 2 and all(r["side"] in ("left", "right", None) for r in recs)
     summary = (out / "summary.md").read_text()
     assert "## Sides taken (detour tasks)" in summary and "| reach_around | l1@1 |" in summary
+    assert (out / "reach_around" / "modes.png").read_bytes()[:8] == PNG_MAGIC

@@ -320,6 +320,7 @@ def run_matrix(cfg: MatrixConfig, out: str | Path, runs: str | Path = "outputs/e
     bar.close()
     timings["total"] = round(time.perf_counter() - start, 1)
     rows = write_results(cfg, out)
+    plot_detour_modes(cfg, out)
     write_manifest(cfg, out, runs, results, timings)
     failed = [f"{k[0]}/{k[1]}" for k, v in results.items() if any(x.endswith("_error") for x in v)]
     if failed:
@@ -460,6 +461,38 @@ def sides_taken(cfg: MatrixConfig, out: Path) -> str:
         return ""
     head = "\n## Sides taken (detour tasks)\n\n| suite | head@steps | left, succeeded | right, succeeded | failed | "
     return head + "episodes |\n|---|---|---:|---:|---:|---:|\n" + "\n".join(lines) + "\n"
+
+
+def plot_detour_modes(cfg: MatrixConfig, out: Path) -> list[Path]:
+    """``<suite>/modes.png`` for each suite evaluated on a detour task: every evaluated head's chunks sampled
+    with 16 noises from the first held-out observation, at 1 step and at its default (``vla_adapter.modes``)."""
+    from vla_adapter.envs import parse_suite
+    from vla_adapter.envs.metaworld import DETOUR_TASKS, MetaWorldEnv
+    from vla_adapter.evaluate import read_episodes
+    from vla_adapter.modes import chunk_paths, plot_modes
+    from vla_adapter.policy import VLAPolicy
+
+    paths = []
+    for s in cfg.suites:
+        kind, tasks = parse_suite(s.eval_suite, s.tasks)
+        if kind != "metaworld" or not all(t in DETOUR_TASKS for t in tasks):
+            continue
+        env, panels = None, {}
+        for h in reported_heads(cfg, out):
+            recs = read_episodes(out / s.name / h)
+            if not recs:
+                continue
+            if env is None:
+                data = recipe_config(s, h, Path("."), cfg.seed).data
+                env = MetaWorldEnv(tasks[0], seed=cfg.seed, resolution=data.resolution or None,
+                                   fast_render=data.fast_render)  # fmt: skip
+            policy = VLAPolicy.from_pretrained(recs[0]["checkpoint"]).eval()
+            for n in sorted({1, default_steps(h)} & set(head_steps(h, cfg.steps))):
+                panels[f"{h}@{n}"] = chunk_paths(policy, env, s.first_episode, n, seed=cfg.seed)
+        if panels:
+            paths.append(plot_modes(panels, env, out / s.name / "modes.png"))
+            env.close()
+    return paths
 
 
 def plot(rows: list[dict], out: Path, heads: tuple = HEADS) -> list[Path]:
