@@ -23,6 +23,9 @@ def test_two_points_of_one_trajectory_agree_on_its_end():
         return x @ w + tt[:, None, None] + d[:, None, None] ** 2
 
     x_t, target = consistency_target(jump, x0, x1, t, dt)
+    w.requires_grad_()
+    assert not consistency_target(jump, x0, x1, t, dt)[1].requires_grad  # the jump is a stop-gradient target
+    w.requires_grad_(False)
     t2 = t + dt
     x_t2 = (1 - t2)[:, None, None] * x0 + t2[:, None, None] * x1  # the same pair's path, built here
     end_later = x_t2 + (1 - t2)[:, None, None] * jump(x_t2, t2, dt)
@@ -80,6 +83,8 @@ def test_the_loss_regresses_each_kind_of_sample_on_its_own_target():
     assert all(p.grad is not None for p in h.parameters() if p.requires_grad)
     with pytest.raises(ValueError, match=r"time \(4, 2\) = \(t, dt\)"):
         h.compute_loss(f, actions, state, noise=noise, time=t)
+    with pytest.raises(ValueError, match="0 <= t < 1"):
+        h.compute_loss(f, actions, state, noise=noise, time=torch.tensor([[1.0, 0.5]] * 4))
 
 
 def test_n_steps_take_steps_of_one_over_n(monkeypatch):

@@ -25,7 +25,7 @@ def test_paths_follow_each_sampled_chunk_from_the_hand(tmp_path):
     with torch.no_grad():
         chunk = policy.predict_action_chunk(policy_observation(env.observation(), env, policy.config.image_keys,
                                                                False), num_steps=2, noise=noise)  # fmt: skip
-    want = env.raw_obs[:2] + np.cumsum(chunk[0, :, :2].numpy() * ACTION_SCALE, axis=0)
+    want = env.raw_obs[:2] + np.cumsum(chunk[0, :, :2].clamp(-1, 1).numpy() * ACTION_SCALE, axis=0)
     assert np.allclose(paths[1, 1:], want, atol=1e-6)
     assert not np.allclose(paths[0], paths[1])
     png = plot_modes({"flow_inn@2": paths, "again": paths}, env, tmp_path / "modes.png")

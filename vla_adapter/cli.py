@@ -242,12 +242,13 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("eval-matrix", help="make eval: train (or reuse) every head, evaluate at each step count")
     p.add_argument("--preset", default="full", help="full (make eval), quick (small) or multimodal (two-strategy "
                    "demonstrations: make eval-multimodal)")  # fmt: skip
-    p.add_argument("--out", default=None, help="results folder (default eval/results, quick: eval/results/quick)")
+    p.add_argument("--out", default=None, help="results folder (default eval/results; other presets: "
+                   "eval/results/<preset>)")  # fmt: skip
     p.add_argument(
         "--runs",
         default=None,
         help="checkpoints, reused / resumed when present (default "
-        "outputs/eval_matrix, quick: outputs/eval_matrix_quick)",
+        "outputs/eval_matrix; other presets: outputs/eval_matrix_<preset>)",
     )
     p.add_argument("--workers", type=int, default=None, help="jobs at once, one thread each (default 2)")
     p.add_argument("--heads", default=None, help="comma-separated heads to train and evaluate (default: all)")

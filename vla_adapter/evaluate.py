@@ -230,7 +230,8 @@ def run_episode(policy, env, episode: int, num_steps: int, max_steps: int, appen
         steps += 1
         if getattr(env, "failed", False):  # lost for good (a detour task's column entered): no need to go on
             break
-    side = {"side": env.passed_side} if hasattr(env, "passed_side") else {}  # a detour task: the side it took
+    # a detour task: the side it passed the column on, and whether it entered it
+    side = {"side": env.passed_side, "entered": bool(env.failed)} if hasattr(env, "passed_side") else {}
     return {
         "success": bool(success),
         **side,

@@ -2,6 +2,7 @@
 
     vla-adapter eval-matrix --preset full     # make eval: Meta-World + libero_object, ~60 min on 2 cores (data cached)
     vla-adapter eval-matrix --preset quick    # make eval-quick: a small Meta-World matrix (not re-timed at 1000 steps)
+    vla-adapter eval-matrix --preset multimodal  # make eval-multimodal: reach-around-v3, two-strategy demos + control
 
 For each suite of the preset: generate (or reuse) the scripted demonstrations, train (or reuse, or resume)
 one checkpoint per head with the suite's recipe preset, evaluate each checkpoint at every step count (a head
@@ -13,7 +14,9 @@ whose steps change nothing, l1, at its one) on held-out starts (init states / po
 - ``success_vs_steps.png``, ``latency_vs_steps.png``;
 - ``paper_tables.md``: the paper's published tables, labelled as not measured here;
 - ``<suite>/<head>/episodes.jsonl`` (one line per episode; a rerun continues), ``matrix.json`` (the
-  config, versions, wall times), ``logs/`` (each job's output).
+  config, versions, wall times), ``logs/`` (each job's output);
+- for a suite evaluated on a detour task (reach-around-v3): the sides its episodes took, in the summary, and
+  ``<suite>/modes.png`` (each head's chunks sampled with several noises from one observation).
 
 Checkpoints go to ``--runs`` (default ``outputs/eval_matrix``); a finished one is reused, an interrupted one
 resumed, one trained with other settings refused (delete it, or pass another ``--runs``). Jobs run in
@@ -206,6 +209,22 @@ def _in_log(log: Path):
     return f
 
 
+def check_held_out(spec: SuiteSpec, dataset, recipe) -> None:
+    """One line, before any training, when a demonstration started where the evaluation will (LIBERO init
+    states, Meta-World positions mod 50 of the same benchmark seed): the matrix's episodes must be held out."""
+    from vla_adapter.recipes import describe_data
+
+    data = describe_data(dataset, recipe)
+    if spec.eval_suite.startswith("metaworld:") and data.get("generator_seed", 0) != recipe.policy.seed:
+        return  # other MT1 positions altogether
+    wrap = 50 if spec.eval_suite.startswith("metaworld:") else None
+    starts = {i % wrap if wrap else i for i in range(spec.first_episode, spec.first_episode + spec.episodes_per_task)}
+    for task, used in data.get("train_starts", {}).items():
+        if starts & set(used):
+            raise ValueError(f"{spec.name}: the demonstrations of {task} used starts {sorted(starts & set(used))}, "
+                             f"which the evaluation (from {spec.first_episode}) would reuse: not held out")  # fmt: skip
+
+
 def train_job(spec: SuiteSpec, head: str, runs: str, seed: int, log: str) -> dict:
     """Trains (or reuses / resumes) one checkpoint; returns its policy folder and the wall time."""
     _in_log(Path(log))
@@ -270,7 +289,7 @@ def run_matrix(cfg: MatrixConfig, out: str | Path, runs: str | Path = "outputs/e
     for s in active:  # the demonstrations first, once per suite (the generator uses every core itself)
         t0 = time.perf_counter()
         print(f"[matrix] data for {s.name} ...", flush=True)
-        load_data(configs[(s.name, cfg.heads[0])])
+        check_held_out(s, *load_data(configs[(s.name, cfg.heads[0])])[:1], configs[(s.name, cfg.heads[0])])
         timings[f"data/{s.name}"] = round(time.perf_counter() - t0, 1)
 
     threads = os.environ.get("OMP_NUM_THREADS")
@@ -320,8 +339,11 @@ def run_matrix(cfg: MatrixConfig, out: str | Path, runs: str | Path = "outputs/e
     bar.close()
     timings["total"] = round(time.perf_counter() - start, 1)
     rows = write_results(cfg, out)
-    plot_detour_modes(cfg, out)
     write_manifest(cfg, out, runs, results, timings)
+    try:
+        plot_detour_modes(cfg, out)
+    except Exception as e:  # noqa: BLE001 - a figure; the results above are written
+        print(f"[matrix] modes.png not written: {type(e).__name__}: {e}", flush=True)
     failed = [f"{k[0]}/{k[1]}" for k, v in results.items() if any(x.endswith("_error") for x in v)]
     if failed:
         print(f"[matrix] failed jobs: {', '.join(failed)} (see {out / 'logs'})", flush=True)
@@ -440,10 +462,10 @@ def per_task(cfg: MatrixConfig, out: Path) -> str:
 
 
 def sides_taken(cfg: MatrixConfig, out: Path) -> str:
-    """Detour tasks (reach-around-v3): per head@steps, the episodes that passed the column on the left / on the
-    right / entered it. A head that keeps the demonstrated modes apart passes on both sides (when both were
-    demonstrated) and never enters; one that averages them goes straight through. '' when no episode records a
-    side."""
+    """Detour tasks (reach-around-v3): per head@steps, the episodes that succeeded passing the column on the left /
+    on the right, that entered it, and that failed otherwise (time out). A head that keeps the demonstrated modes
+    apart passes on both sides (when both were demonstrated) and never enters; one that averages them goes
+    straight through. '' when no episode records a side."""
     from vla_adapter.evaluate import read_episodes
 
     lines = []
@@ -454,13 +476,16 @@ def sides_taken(cfg: MatrixConfig, out: Path) -> str:
                 if "side" in r:
                     cells.setdefault(r["num_steps"], []).append(r)
             for n, rs in sorted(cells.items()):
-                entered = sum(1 for r in rs if not r["success"])
-                left = sum(1 for r in rs if r["success"] and r["side"] == "left")
-                lines.append(f"| {s.name} | {h}@{n} | {left} | {len(rs) - entered - left} | {entered} | {len(rs)} |")
+                won = [r for r in rs if r["success"]]
+                left = sum(1 for r in won if r["side"] == "left")
+                entered = sum(1 for r in rs if r.get("entered"))
+                lines.append(f"| {s.name} | {h}@{n} | {left} | {len(won) - left} | {entered} | "
+                             f"{len(rs) - len(won) - entered} | {len(rs)} |")  # fmt: skip
     if not lines:
         return ""
-    head = "\n## Sides taken (detour tasks)\n\n| suite | head@steps | left, succeeded | right, succeeded | failed | "
-    return head + "episodes |\n|---|---|---:|---:|---:|---:|\n" + "\n".join(lines) + "\n"
+    head = ("\n## Sides taken (detour tasks)\n\n| suite | head@steps | succeeded on the left | on the right | "
+            "entered the column | other failures | episodes |\n|---|---|---:|---:|---:|---:|---:|\n")  # fmt: skip
+    return head + "\n".join(lines) + "\n"
 
 
 def plot_detour_modes(cfg: MatrixConfig, out: Path) -> list[Path]:

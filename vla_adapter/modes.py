@@ -18,7 +18,8 @@ ACTION_SCALE = 0.01  # m of hand motion per unit of Meta-World action (SawyerXYZ
 
 def chunk_paths(policy, env, episode: int, num_steps: int, samples: int = 16, seed: int = 0) -> np.ndarray:
     """(samples, H + 1, 2): the hand's start and its commanded positions after each action of each sampled
-    chunk, in the horizontal plane (action * ACTION_SCALE summed; the hand lags its command a little)."""
+    chunk, in the horizontal plane (action, clipped as the env does, * ACTION_SCALE summed; the hand lags its
+    command a little). Meta-World policies read the state as given (no appended object state)."""
     import torch
 
     from vla_adapter.evaluate import policy_observation
@@ -32,7 +33,7 @@ def chunk_paths(policy, env, episode: int, num_steps: int, samples: int = 16, se
     with torch.no_grad():
         chunk = policy.predict_action_chunk(batch, num_steps=num_steps, noise=noise).float().numpy()
     start = np.asarray(env.raw_obs[:2], dtype=np.float64)
-    steps = np.cumsum(chunk[:, :, :2] * ACTION_SCALE, axis=1)
+    steps = np.cumsum(np.clip(chunk[:, :, :2], -1.0, 1.0) * ACTION_SCALE, axis=1)  # the env clips to [-1, 1]
     return np.concatenate([np.broadcast_to(start, (samples, 1, 2)), start + steps], axis=1)
 
 

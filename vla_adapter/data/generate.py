@@ -123,7 +123,7 @@ def rollout_metaworld(env, episode: int, noise: float, noise_seed: int = 0):
     obs = env.reset(episode)
     rng = np.random.default_rng(noise_seed)
     frames, steps, success = [], 0, False
-    while steps < env.max_steps and not success:
+    while steps < env.max_steps and not success and not env.failed:  # failed: a detour task's column entered
         action = env.expert_action()
         executed = action
         if noise:
@@ -275,9 +275,9 @@ def generate(
             writer.add_episode(frames, rec["instruction"], extra={**meta, "success": True})
             kept[key].append(meta)
             bar.update(1)
-            if "mode" in meta:
-                modes = rec.setdefault("kept_modes", {})
-                modes[meta["mode"]] = modes.get(meta["mode"], 0) + 1
+        modes = [e["mode"] for e in writer.episode_meta() if str(e["task_id"]) == key and "mode" in e]
+        if modes:  # from the episodes on disk, as the counts below, so a resumed run counts them all
+            rec["kept_modes"] = {m: modes.count(m) for m in sorted(set(modes))}
         rec["attempts"] = meta["attempt"] + 1
         rec["successes"] += int(success)
         rec["success_rate"] = rec["successes"] / rec["attempts"]

@@ -37,7 +37,8 @@ INSTRUCTIONS = {
 # Tasks of our own on a benchmark task's scene, where the number of inference steps matters: the straight path
 # is forbidden, so an expert must choose a side and a head that averages the demonstrated sides fails.
 # reach-around-v3: reach-v3 with a virtual column (not drawn) of PILLAR_RADIUS around the midpoint, in the
-# horizontal plane, of the hand's start and the goal (both in the state, so the column is too); entering it
+# horizontal plane, of the hand's start and the goal (reach-v3's start is fixed and the goal is in the state, so
+# a policy can place the column); entering it
 # fails the episode. Its expert passes the column on one side, through a via-point DETOUR from the straight
 # line: always on the left, or (``multimodal``) left or right at random per episode.
 DETOUR_TASKS = {"reach-around-v3": "reach-v3"}

@@ -2,8 +2,8 @@
 Consistency Flow Training"): flow matching plus a consistency objective, so one or two steps suffice. One step
 by default.
 
-The network sees the step it is asked to take: v(x_t, t, dt), read as the average velocity from t over dt, so
-x_{t+dt} = x_t + dt v. Training mixes two kinds of samples (noise x0 at t = 0, data x1 at t = 1):
+The network sees the step it is asked to take, v(x_t, t, dt), and sampling moves x_{t+dt} = x_t + dt v.
+Training mixes two kinds of samples (noise x0 at t = 0, data x1 at t = 1):
 
 - flow (dt = 0): x_t = (1 - t) x0 + t x1, target x1 - x0, the instantaneous velocity;
 - consistency (dt > 0): from the same pair, the point t' = min(t + dt, 1) further on the same straight path;
@@ -13,18 +13,20 @@ x_{t+dt} = x_t + dt v. Training mixes two kinds of samples (noise x0 at t = 0, d
 
 N steps at inference: Euler over [i/N, (i+1)/N] with dt = 1/N.
 
-Copied from ManiFlow's published code (``ManiFlow_Policy``, ``maniflow_image_policy.py``): the flow / consistency
-split 0.75 / 0.25; flow times from its beta schedule (s * Beta(1, 1.5), s = 0.999, which is the project's
-``openpi_beta``); consistency times t on the grid {0, 1/10, ..., 9/10} (its ``denoise_timesteps`` = 10, the
-``discrete`` mode) with dt ~ U(0, 1), the same dt for both points, t + dt clipped at 1; the step size (its
-``relative`` target time) as the network's second time input; plain MSE on both parts, summed. Changed: the
-split is drawn per sample (Bernoulli(0.25)) instead of slicing the batch, so a sample's loss does not depend on
-its place in the batch or on how a batch is split over processes; the consistency target comes from the online
-network under stop-gradient instead of ManiFlow's EMA copy (the trainer's ``train.ema_decay`` keeps an EMA for
-evaluation, not inside the loss; improved consistency training, Song & Dhariwal 2023, drops the EMA teacher
-too); the loss is masked over padded entries and averaged over the batch instead of summed per part; the
-default is 1 inference step (its configs use 10). The network is the flow + INN head's (GR00T-style DiT by
-default, Pi-style expert as an option), with dt entering its adaptive norms as MeanFlow's interval end does.
+Copied from ManiFlow's published code (``ManiFlow_Policy``, ``maniflow_image_policy.py``): the flow /
+consistency split 0.75 / 0.25; flow times from its beta schedule (s * Beta(1, 1.5), s = 0.999, which is the
+project's ``openpi_beta``); consistency times t on the grid {0, 1/10, ..., 9/10} (its ``denoise_timesteps`` =
+10, the ``discrete`` mode) with dt ~ U(0, 1), the same dt for both points, t + dt clipped at 1; the step size
+(its ``relative`` target time) as the network's second time input; plain MSE. Changed: the split is drawn per
+sample (Bernoulli(0.25)) instead of slicing the batch, so a sample's loss does not depend on its place in the
+batch or on how a batch is split over processes; the consistency target comes from the online network under
+stop-gradient instead of ManiFlow's EMA copy (the trainer's ``train.ema_decay`` keeps an EMA for evaluation, not
+inside the loss; improved consistency training, Song & Dhariwal 2023, drops the EMA teacher too); the loss is
+one masked mean over all samples instead of ManiFlow's mean of each part summed (so a consistency sample weighs
+as much as a flow sample here, three times as much there); the no-gradient jump runs on the whole batch (the
+flow rows' results are discarded: one extra forward without backward); the default is 1 inference step (its
+configs use 10). The network is the flow + INN head's (GR00T-style DiT by default, Pi-style expert as an
+option), with dt entering its adaptive norms as MeanFlow's interval end does.
 """
 
 from __future__ import annotations
@@ -104,6 +106,8 @@ class ManiFlowHead(MeanFlowHead):
         noise, time = self.training_draws(x1, noise, time, time_shape=(2,), what=" = (t, dt)")
         x0, time = noise.to(x1), time.to(x1)
         t, dt = time[:, 0], time[:, 1]
+        if not (bool(((t >= 0) & (t < 1)).all()) and bool(((dt >= 0) & (dt <= 1)).all())):
+            raise ValueError("maniflow time = (t, dt) needs 0 <= t < 1 and 0 <= dt <= 1")
         consistency = dt > 0
         x_flow = interpolate(x0, x1, t)
         t_ct = torch.where(consistency, t, torch.zeros_like(t))  # flow rows: any finite stand-in, discarded below
