@@ -433,6 +433,7 @@ def _fixed_loss(h, emb, targets, states) -> float:
             return h.compute_loss(f, targets[c], states[c])["loss"].item()
 
 
+@pytest.mark.slow  # 30-130 s a head on this machine: make test-slow (and CI) runs it, make test does not
 @pytest.mark.parametrize("name", sorted(HEADS))
 def test_each_head_learns_a_conditional_problem(name):
     emb, targets, states = _problem()
