@@ -83,6 +83,31 @@ def test_libero_env_reused_across_episodes_matches_a_fresh_one():
     np.testing.assert_allclose(again, first, atol=1e-8)
 
 
+def test_a_libero_rollout_does_not_depend_on_the_global_random_state():
+    """robosuite's reset() places the objects with the unseeded global np.random before set_init_state replaces
+    them; what the solver kept from that placement must not reach the rollout (it did, ~1e-6 from step ~30, and
+    made every generated demonstration differ from process to process)."""
+    from vla_adapter.envs.libero import LiberoEnv
+    from vla_adapter.envs.libero_expert import LiberoObjectExpert
+
+    env = LiberoEnv("libero_object", 0, resolution=None)
+    try:
+        actions = []
+        for seed in (0, 1):
+            np.random.seed(seed)
+            expert = LiberoObjectExpert()
+            env.reset(0)
+            expert.reset(env)
+            run = []
+            for _ in range(60):
+                run.append(expert.act(env))
+                env.step(run[-1], render=False)
+            actions.append(np.array(run))
+    finally:
+        env.close()
+    np.testing.assert_array_equal(actions[1], actions[0])
+
+
 @pytest.mark.slow
 def test_only_the_cameras_asked_for_are_rendered_and_stored(tmp_path):
     from vla_adapter.envs.libero import LiberoEnv

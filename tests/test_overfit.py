@@ -1,5 +1,11 @@
 """The loop can learn at all: one LIBERO demonstration, trained on until its loss is small, is reproduced
-closed loop from its own init state (issue 10's overfit check; the replay check is in test_generate_libero)."""
+closed loop from its own init state (issue 10's overfit check; the replay check is in test_generate_libero).
+
+The head is l1 (a regression: one action per observation), so the check is about the loop (demonstration,
+normalisation, training, checkpoint, evaluator, simulator), not a sampler's luck: flow_inn trained the same
+way (1500 steps, one demonstration, 2026-12-17) succeeded at 2 steps and failed at 1, 4 and 10, and before
+LIBERO rollouts were made independent of the global random state it passed or failed from one process to the
+next (the demonstration moved by ~1e-6). The heads' own learning is checked in test_heads."""
 
 import csv
 
@@ -11,7 +17,7 @@ from vla_adapter.recipes import apply_override, preset, run
 
 @pytest.mark.slow
 def test_one_demonstration_overfit_succeeds_from_its_init_state(tmp_path):
-    cfg = preset("debug", "flow_inn")  # task 0, one demonstration (init state 0), frozen tiny backbone, 32² camera
+    cfg = preset("debug", "l1")  # task 0, one demonstration (init state 0), frozen tiny backbone, 32² camera
     for key, value in {"data.cache_dir": str(tmp_path / "data"), "train.output_dir": str(tmp_path / "run"),
                        "train.max_steps": 1500, "train.batch_size": 32, "train.save_every": 1500,
                        "train.warmup_steps": 50, "train.tracker": "none"}.items():  # fmt: skip

@@ -204,6 +204,11 @@ class LiberoEnv:
         self.env.reset()
         states = self.task.init_states
         self.raw_obs = self.env.set_init_state(states[init_index % len(states)])
+        # IMPORTANT: the contact solver starts from qacc_warmstart, which set_init_state leaves as the random
+        # placement of reset() made it (robosuite draws from the unseeded global np.random). Left alone, two
+        # rollouts from one init state differ by ~1e-6 from step ~30 on, differently in every process, and a
+        # policy trained on them can succeed or fail with it. Zeroed, a rollout is a function of its init state.
+        self.env.env.sim.data._data.qacc_warmstart[:] = 0
         for _ in range(NUM_SETTLE_STEPS):  # objects start slightly sunk and pop up
             self.raw_obs, _, _, _ = self.env.step(NOOP_ACTION)
         return self.observation()
