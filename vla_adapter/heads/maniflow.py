@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import torch
 
-from vla_adapter.heads.base import expand_action_mask, register_head
+from vla_adapter.heads.base import register_head
 from vla_adapter.heads.flow import interpolate, masked_mse, sample_time
 from vla_adapter.heads.meanflow import MeanFlowHead, MeanFlowHeadConfig
 
@@ -99,13 +99,7 @@ class ManiFlowHead(MeanFlowHead):
 
     def compute_loss(self, features, actions, state=None, action_mask=None, noise=None, time=None):
         """``noise`` (B, H, A) and ``time`` (B, 2) = (t, dt) override the random draws (dt = 0: a flow sample)."""
-        self.check_inputs(features, state, actions)
-        mask = expand_action_mask(action_mask, actions)  # (B, H, A) float
-        ctx = self.encode(features, state)
-        x1 = actions * mask  # padded entries -> 0 so their values never reach the network
-        noise, time = self.training_draws(x1, noise, time, time_shape=(2,), what=" = (t, dt)")
-        x0, time = noise.to(x1), time.to(x1)
-        t, dt = time[:, 0], time[:, 1]
+        mask, ctx, x1, x0, t, dt = self.loss_inputs(features, actions, state, action_mask, noise, time, " = (t, dt)")
         if not (bool(((t >= 0) & (t < 1)).all()) and bool(((dt >= 0) & (dt <= 1)).all())):
             raise ValueError("maniflow time = (t, dt) needs 0 <= t < 1 and 0 <= dt <= 1")
         consistency = dt > 0

@@ -108,15 +108,20 @@ class MeanFlowHead(FlowMatchingHead):
         end = self.end_mlp(sinusoidal_embedding(r, self.width, 2 * torch.pi, 2 * torch.pi * 1e4).to(x.dtype))
         return self.net(x, t, {**ctx, "extra_cond": end})
 
-    def compute_loss(self, features, actions, state=None, action_mask=None, noise=None, time=None):
-        """``noise`` (B, H, A) and ``time`` (B, 2) = (t, r) override the random draws."""
+    def loss_inputs(self, features, actions, state, action_mask, noise, time, what: str):
+        """What a two-time loss starts from: (mask, ctx, x1, x0, first time, second time), with ``noise``
+        (B, H, A) and ``time`` (B, 2) overriding the random draws (``what`` names the two times in errors)."""
         self.check_inputs(features, state, actions)
         mask = expand_action_mask(action_mask, actions)  # (B, H, A) float
         ctx = self.encode(features, state)
         x1 = actions * mask  # padded entries -> 0 so their values never reach the network
-        noise, time = self.training_draws(x1, noise, time, time_shape=(2,), what=" = (t, r)")
+        noise, time = self.training_draws(x1, noise, time, time_shape=(2,), what=what)
         x0, time = noise.to(x1), time.to(x1)
-        t, r = time[:, 0], time[:, 1]
+        return mask, ctx, x1, x0, time[:, 0], time[:, 1]
+
+    def compute_loss(self, features, actions, state=None, action_mask=None, noise=None, time=None):
+        """``noise`` (B, H, A) and ``time`` (B, 2) = (t, r) override the random draws."""
+        mask, ctx, x1, x0, t, r = self.loss_inputs(features, actions, state, action_mask, noise, time, " = (t, r)")
         x_t, v = interpolate(x0, x1, t), x1 - x0
         u, target = meanflow_target(lambda x, tt: self._u(x, tt, r, ctx), x_t, t, r, v)
         loss = masked_mse(u, target, mask)
