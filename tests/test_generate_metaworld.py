@@ -84,32 +84,37 @@ def _straight_to_goal(obs: np.ndarray) -> np.ndarray:
 
 def test_reach_around_needs_a_side_and_its_expert_takes_either():
     """Both sides' expert succeeds; going straight (what averaging the sides gives) enters the column and fails
-    the episode even though it reaches the goal; the multimodal expert's side is a reproducible coin per
-    episode, the unimodal one's always the left."""
-    env = MetaWorldEnv("reach-around-v3", multimodal=True)
-    sides = set()
-    for ep in range(6):
-        env.reset(ep)
-        done = False
-        while not done and env.elapsed_steps < env.max_steps:
-            _, _, done, _ = env.step(env.expert_action(), render=False)
-        assert done and not env.failed and env.passed_side == env.mode
-        sides.add(env.mode)
+    the episode even though it reaches the goal."""
+    env = MetaWorldEnv("reach-around-v3")
+    for ep in range(3):
+        for mode in ("left", "right"):
+            env.reset(ep, mode)
+            done = False
+            while not done and env.elapsed_steps < env.max_steps:
+                _, _, done, _ = env.step(env.expert_action(), render=False)
+            assert done and not env.failed and env.passed_side == env.mode == mode
         env.reset(ep)
         for _ in range(80):
             _, _, done, info = env.step(_straight_to_goal(env.raw_obs), render=False)
             assert not done
         assert env.failed and info["success"]  # at the goal, but through the column
-    assert sides == {"left", "right"}
-    env = MetaWorldEnv("reach-around-v3")
-    assert {env.reset(e) is not None and env.mode for e in range(6)} == {"left"}  # without multimodal
+    assert env.reset(0) is not None and env.mode == "left"  # the default side
+    with pytest.raises(ValueError, match="mode must be one of"):
+        env.reset(0, "up")
 
 
 def test_multimodal_generation_records_each_episodes_side(tmp_path):
     gen = generate("metaworld:reach-around-v3", 6, tmp_path / "mm", resolution=0, progress=False, multimodal=True)
     eps = [json.loads(line) for line in (tmp_path / "mm" / "meta" / "episodes.jsonl").read_text().splitlines()]
     modes = [e["mode"] for e in eps]
-    assert set(modes) == {"left", "right"} and gen["args"]["multimodal"] is True
+    # every start shown both ways: positions 0, 0, 1, 1, 2, 2, left then right
+    assert modes == ["left", "right"] * 3 and [e["variation"] for e in eps] == [0, 0, 1, 1, 2, 2]
+    assert gen["args"]["multimodal"] == "paired"
+    ds = LeRobotDataset(tmp_path / "mm")
+    firsts = [ds.state[ds.episode_bounds[e][0]] for e in sorted(ds.episode_bounds)]
+    for a, b in zip(firsts[::2], firsts[1::2], strict=True):
+        np.testing.assert_array_equal(a, b)  # the pair starts from one observation
+    assert np.abs(firsts[0] - firsts[2]).max() > 0.01
     assert gen["tasks"]["reach-around-v3"]["kept_modes"] == {m: modes.count(m) for m in set(modes)}
     with pytest.raises(ValueError, match="--multimodal: no task of metaworld:reach-v3 has two strategies"):
         generate("metaworld:reach-v3", 1, tmp_path / "no", resolution=0, progress=False, multimodal=True)

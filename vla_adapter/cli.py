@@ -187,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--multimodal",
         action="store_true",
-        help="experts with two strategies (metaworld:reach-around-v3) pick one per episode (else the first)",
+        help="experts with two strategies (metaworld:reach-around-v3) show each start both ways (else the first)",
     )
     p.set_defaults(func=_generate)
     p = sub.add_parser("eval", help="closed-loop success and latency of a checkpoint at several step counts")

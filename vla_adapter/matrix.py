@@ -119,7 +119,7 @@ def preset(name: str) -> MatrixConfig:
         data = {"data.suite": "metaworld:reach-around-v3", "data.episodes_per_task": 20, "train.max_steps": 3000}
         return MatrixConfig(
             suites=[
-                # the expert passes the column left or right at random per episode: a head must pick a side
+                # every start shown passing the column on the left and on the right: a head must pick a side
                 SuiteSpec("reach_around", "metaworld", {**data, "data.multimodal": True},
                           eval_suite="metaworld:reach-around-v3", episodes_per_task=25),
                 # the control: always on the left, so a failure above is the modes', not the task's

@@ -73,7 +73,7 @@ class DataConfig:
         if self.noise:
             name += f"_n{self.noise:g}"
         if self.multimodal:
-            name += "_mm"
+            name += "_mm2"  # each start shown on both sides (_mm: a side per start, drawn by a coin)
         if seed:
             name += f"_g{seed}"
         if self.suite.startswith("libero"):

@@ -112,15 +112,16 @@ def rollout_libero(
     return (_stack(frames) if frames else None), success, steps
 
 
-def rollout_metaworld(env, episode: int, noise: float, noise_seed: int = 0):
-    """One expert episode on the benchmark's positions ``episode`` (mod 50): (frames or None, success, steps).
+def rollout_metaworld(env, episode: int, noise: float, noise_seed: int = 0, mode: str = "left"):
+    """One expert episode on the benchmark's positions ``episode`` (mod 50), a detour task's column passed on
+    side ``mode``: (frames or None, success, steps).
 
     ``noise`` > 0 (DART-style, as LIBERO): the executed action gets Gaussian noise of that std (clipped to
     [-1, 1]) and the expert's own action is recorded, so the data show how to recover, not how to be noisy.
     IMPORTANT: the expert's action is recorded unclipped (the env clips it): a policy that undershoots a
     saturated command by some margin still executes it at full strength. Trained on the clipped actions, the
     metaworld preset's flow_inn@1 fell from 9/13 to 0/13 on push and 13/13 to 7/13 on drawer-close."""
-    obs = env.reset(episode)
+    obs = env.reset(episode, mode)
     rng = np.random.default_rng(noise_seed)
     frames, steps, success = [], 0, False
     while steps < env.max_steps and not success and not env.failed:  # failed: a detour task's column entered
@@ -205,8 +206,9 @@ def generate(
     """Writes (or continues) the dataset at ``out``; returns the content of meta/generation.json.
 
     ``multimodal``: the experts of tasks with two strategies (the detour tasks, ``envs.metaworld.DETOUR_TASKS``)
-    choose one at random per episode, recorded as the episode's ``mode`` (episodes.jsonl) and counted per task in
-    generation.json; without it they always take the first."""
+    show each start both ways (``envs.metaworld.paired_attempt``: attempt k from position k // 2, side k % 2),
+    recorded as the episode's ``mode`` (episodes.jsonl) and counted per task in generation.json; without it
+    they always take the first."""
     if episodes_per_task < 1:
         raise ValueError(f"--episodes-per-task must be >= 1, got {episodes_per_task}")
     if resolution < 0:
@@ -240,8 +242,8 @@ def generate(
     args = {"suite": suite, "resolution": resolution, "seed": seed, "noise": noise}
     if kind == "metaworld" and noise:  # older noisy Meta-World datasets recorded the noisy action: refused
         args["noise_recorded"] = "expert"
-    if multimodal:  # (datasets without it keep their old args)
-        args["multimodal"] = True
+    if multimodal:  # (datasets without it keep their old args; those of the earlier per-episode coin, True, differ)
+        args["multimodal"] = "paired"
     if kind == "libero" and cameras != check_cameras(None):  # (datasets with both cameras keep their old args)
         args["cameras"] = cameras
     old = dict(gen.get("args", {}))
@@ -325,20 +327,21 @@ def generate(
                     for result in results:
                         record(task, *result)
     else:
-        from vla_adapter.envs.metaworld import MetaWorldEnv, instruction
+        from vla_adapter.envs.metaworld import DETOUR_TASKS, MetaWorldEnv, instruction, paired_attempt
 
         for task in pending:
             rec = per_task[str(task)]
             t0 = time.perf_counter()
-            env = MetaWorldEnv(task, seed=seed, resolution=resolution or None, fast_render=fast_render,
-                               multimodal=multimodal)  # fmt: skip
+            env = MetaWorldEnv(task, seed=seed, resolution=resolution or None, fast_render=fast_render)
+            paired = multimodal and task in DETOUR_TASKS
             rec["instruction"] = instruction(task)
             while len(kept[str(task)]) < episodes_per_task and rec["attempts"] < max_attempts:
                 attempt = rec["attempts"]
                 # per attempt, so a resumed run draws what an uninterrupted one would
                 noise_seed = seed * 100_003 + attempt
-                frames, success, _ = rollout_metaworld(env, attempt, noise, noise_seed)
-                meta = {"task_id": task, "attempt": attempt, "variation": attempt % 50, "noise_seed": noise_seed}
+                position, mode = paired_attempt(attempt) if paired else (attempt, "left")
+                frames, success, _ = rollout_metaworld(env, position, noise, noise_seed, mode)
+                meta = {"task_id": task, "attempt": attempt, "variation": position % 50, "noise_seed": noise_seed}
                 if env.mode is not None:
                     meta["mode"] = env.mode
                 record(task, meta, frames, success, time.perf_counter() - t0)

@@ -40,7 +40,7 @@ INSTRUCTIONS = {
 # horizontal plane, of the hand's start and the goal (reach-v3's start is fixed and the goal is in the state, so
 # a policy can place the column); entering it
 # fails the episode. Its expert passes the column on one side, through a via-point DETOUR from the straight
-# line: always on the left, or (``multimodal``) left or right at random per episode.
+# line: always on the left, or (generate ``--multimodal``) each position twice, once on each side.
 DETOUR_TASKS = {"reach-around-v3": "reach-v3"}
 INSTRUCTIONS["reach-around-v3"] = "reach to the goal position around the pillar"
 PILLAR_RADIUS, DETOUR = 0.03, 0.07  # m; the straight reaches are 0.2-0.32 m long in the horizontal plane
@@ -58,9 +58,11 @@ def known_tasks() -> list[str]:
     return sorted([*ENV_POLICY_MAP, *DETOUR_TASKS])
 
 
-def episode_mode(seed: int, episode: int) -> str:
-    """The side a multimodal expert takes in ``episode`` (a fair coin, reproducible per (seed, episode))."""
-    return MODES[int(np.random.default_rng([seed, episode, 2]).integers(2))]
+def paired_attempt(attempt: int) -> tuple[int, str]:
+    """Multimodal demonstrations of a detour task: attempt k starts from position k // 2 and passes on side
+    k % 2, so every position is shown both ways from the same first observation (with one side per position,
+    a head can learn the side as a function of the position and never has to choose)."""
+    return attempt // 2, MODES[attempt % 2]
 
 
 def check_tasks(tasks: list[str]) -> list[str]:
@@ -80,15 +82,13 @@ def flip(img: np.ndarray) -> np.ndarray:
 class MetaWorldEnv:
     """One Meta-World MT1 task; ``reset(episode)`` sets one of the benchmark's goal/object positions."""
 
-    def __init__(self, task: str, seed: int = 0, resolution: int | None = None, fast_render: bool = False,
-                 multimodal: bool = False):  # fmt: skip
-        """``fast_render``: no MSAA and no shadows (about 3x faster on software GL; pixels differ slightly).
-        ``multimodal``: a detour task's expert picks its side per episode (``episode_mode``), else the left."""
+    def __init__(self, task: str, seed: int = 0, resolution: int | None = None, fast_render: bool = False):
+        """``fast_render``: no MSAA and no shadows (about 3x faster on software GL; pixels differ slightly)."""
         check_tasks([task])
         import metaworld
         from metaworld.policies import ENV_POLICY_MAP
 
-        self.task, self.resolution, self.seed, self.multimodal = task, resolution, seed, multimodal
+        self.task, self.resolution, self.seed = task, resolution, seed
         scene = DETOUR_TASKS.get(task, task)
         # The MT1 benchmark's 50 goal/object positions, chosen explicitly per episode (reset(episode)):
         # gymnasium's Meta-World/MT1 samples one *before* seeding, so its episodes cannot be reproduced.
@@ -106,14 +106,17 @@ class MetaWorldEnv:
         self.raw_obs = None
         self.mode, self.failed = None, False  # detour tasks: this episode's side; the column was entered
 
-    def reset(self, episode: int) -> dict:
-        """Episode ``episode``: the benchmark's positions number ``episode`` mod 50, reproducibly."""
+    def reset(self, episode: int, mode: str = MODES[0]) -> dict:
+        """Episode ``episode``: the benchmark's positions number ``episode`` mod 50, reproducibly; on a detour
+        task the expert passes the column on side ``mode`` (the policy is not told: the side is its choice)."""
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         self.env.set_task(self.variations[episode % len(self.variations)])
         self.raw_obs, _ = self.env.reset(seed=episode)
         if self.task in DETOUR_TASKS:
             hand, goal = self.raw_obs[:3], self.raw_obs[-3:]
             self.pillar = (hand[:2] + goal[:2]) / 2
-            self.mode = episode_mode(self.seed, episode) if self.multimodal else MODES[0]
+            self.mode = mode
             line = (goal[:2] - hand[:2]) / np.linalg.norm(goal[:2] - hand[:2])
             self.line, self.left = line, np.array([-line[1], line[0]])  # the left: the line turned by +90 degrees
             side = self.left if self.mode == "left" else -self.left
