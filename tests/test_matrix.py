@@ -19,6 +19,7 @@ from vla_adapter.matrix import (
     head_steps,
     preset,
     run_matrix,
+    sides_taken,
     write_manifest,
     write_results,
 )
@@ -198,3 +199,27 @@ def test_a_detour_suite_reports_the_sides_taken(tmp_path, monkeypatch):
     summary = (out / "summary.md").read_text()
     assert "## Sides taken (detour tasks)" in summary and "| reach_around | l1@1 |" in summary
     assert (out / "reach_around" / "modes.png").read_bytes()[:8] == PNG_MAGIC
+
+
+def test_the_sides_table_says_whether_one_step_enters_the_column_more_than_the_default(tmp_path):
+    """Entering the column is what averaging the sides does: the table gives each cell's entry rate with its
+    Wilson interval, and each head at 1 step against its default (pi@10 here) in words."""
+
+    def episodes(entered: int, n: int, steps: int) -> list[dict]:
+        return [{"suite": "metaworld:reach-around-v3", "task": "reach-around-v3", "episode": 25 + i, "seed": 0,
+                 "num_steps": steps, "success": i >= entered, "entered": i < entered,
+                 "side": None if i < entered else "left"} for i in range(n)]  # fmt: skip
+
+    cfg = MatrixConfig(suites=[SuiteSpec("reach_around", "metaworld", {}, eval_suite="metaworld:reach-around-v3")],
+                       heads=("pi",))  # fmt: skip
+    folder = tmp_path / "reach_around" / "pi"
+    folder.mkdir(parents=True)
+    recs = episodes(12, 25, 1) + episodes(1, 25, 10)
+    (folder / EPISODES_FILE).write_text("".join(json.dumps(r) + "\n" for r in recs))
+    table = sides_taken(cfg, tmp_path)
+    assert "| reach_around | pi@1 | 13 | 0 | 12 | 30-67% | 0 | 25 |" in table  # Wilson 12/25: [30.0, 66.5]
+    assert "| reach_around | pi@10 | 24 | 0 | 1 | 1-20% | 0 | 25 |" in table  # 1/25: [0.7, 19.5]
+    assert "pi@1 entered the column in 12/25 episodes, pi@10 in 1/25: the 95% intervals do not overlap" in table
+    recs = episodes(3, 25, 1) + episodes(1, 25, 10)
+    (folder / EPISODES_FILE).write_text("".join(json.dumps(r) + "\n" for r in recs))
+    assert "pi@1 entered the column in 3/25 episodes, pi@10 in 1/25: not distinguishable" in sides_taken(cfg, tmp_path)

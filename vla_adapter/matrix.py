@@ -466,26 +466,40 @@ def sides_taken(cfg: MatrixConfig, out: Path) -> str:
     on the right, that entered it, and that failed otherwise (time out). A head that keeps the demonstrated modes
     apart passes on both sides (when both were demonstrated) and never enters; one that averages them goes
     straight through. '' when no episode records a side."""
-    from vla_adapter.evaluate import read_episodes
+    from vla_adapter.evaluate import read_episodes, wilson_interval
 
-    lines = []
+    lines, verdicts = [], []
     for s in cfg.suites:
         for h in reported_heads(cfg, out):
             cells: dict[int, list] = {}
             for r in read_episodes(out / s.name / h):
                 if "side" in r:
                     cells.setdefault(r["num_steps"], []).append(r)
+            entries = {}  # steps -> (entered, episodes, interval)
             for n, rs in sorted(cells.items()):
                 won = [r for r in rs if r["success"]]
                 left = sum(1 for r in won if r["side"] == "left")
                 entered = sum(1 for r in rs if r.get("entered"))
+                lo, hi = wilson_interval(entered, len(rs))
+                entries[n] = (entered, len(rs), (lo, hi))
+                other = len(rs) - len(won) - entered
                 lines.append(f"| {s.name} | {h}@{n} | {left} | {len(won) - left} | {entered} | "
-                             f"{len(rs) - len(won) - entered} | {len(rs)} |")  # fmt: skip
+                             f"{100 * lo:.0f}-{100 * hi:.0f}% | {other} | {len(rs)} |")  # fmt: skip
+            n_ref = default_steps(h)
+            if n_ref not in (None, 1) and 1 in entries and n_ref in entries:  # averaging shows at 1 step
+                (ea, na, (la, ha)), (eb, nb, (lb, hb)) = entries[1], entries[n_ref]
+                sep = la > hb or lb > ha
+                verdict = "the 95% intervals do not overlap" if sep else "not distinguishable: the intervals overlap"
+                verdicts.append(f"- {s.name}: {h}@1 entered the column in {ea}/{na} episodes, {h}@{n_ref} in "
+                                f"{eb}/{nb}: {verdict}")  # fmt: skip
     if not lines:
         return ""
     head = ("\n## Sides taken (detour tasks)\n\n| suite | head@steps | succeeded on the left | on the right | "
-            "entered the column | other failures | episodes |\n|---|---|---:|---:|---:|---:|---:|\n")  # fmt: skip
-    return head + "\n".join(lines) + "\n"
+            "entered the column | entered, 95% interval | other failures | episodes |\n"
+            "|---|---|---:|---:|---:|---:|---:|---:|\n")  # fmt: skip
+    tail = ("\nEntering the column is what averaging the two sides does; each head at 1 step against its default:\n\n"
+            + "\n".join(verdicts) + "\n") if verdicts else ""  # fmt: skip
+    return head + "\n".join(lines) + "\n" + tail
 
 
 def plot_detour_modes(cfg: MatrixConfig, out: Path) -> list[Path]:
