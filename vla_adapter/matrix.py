@@ -372,6 +372,15 @@ def collect_rows(cfg: MatrixConfig, out: Path) -> list[dict]:
     return rows
 
 
+def interval_verdict(a: tuple, b: tuple, a_higher: bool | None = None) -> str:
+    """What two 95% intervals ``(low, high)`` allow one to say, in the summaries' words; ``a_higher`` (whether
+    a's rate is the higher) adds the direction when they separate."""
+    if not (a[0] > b[1] or b[0] > a[1]):
+        return "not distinguishable: the 95% intervals overlap"
+    direction = "" if a_higher is None else f"{'higher' if a_higher else 'lower'}, and "
+    return direction + "the 95% intervals do not overlap"
+
+
 def compare(rows: list[dict]) -> list[str]:
     """The paper's comparisons, in words: flow_inn at 1 step against every other head at its default step
     count (pi 10, groot 4, l1 1), and each head whose steps matter at 1 step against itself at its default,
@@ -389,12 +398,7 @@ def compare(rows: list[dict]) -> list[str]:
             if a is None or b is None:
                 continue
             sa, sb = a["success_rate"], b["success_rate"]
-            sep = a["ci95_low"] > b["ci95_high"] or b["ci95_low"] > a["ci95_high"]
-            verdict = (
-                f"{'higher' if sa > sb else 'lower'}, and the 95% intervals do not overlap"
-                if sep
-                else "not distinguishable: the 95% intervals overlap"
-            )
+            verdict = interval_verdict((a["ci95_low"], a["ci95_high"]), (b["ci95_low"], b["ci95_high"]), sa > sb)
             lat = ""
             if a.get("latency_ms_mean") and b.get("latency_ms_mean"):
                 lat = f"; latency per chunk {a['latency_ms_mean'] / b['latency_ms_mean']:.2f}x"
@@ -488,8 +492,7 @@ def sides_taken(cfg: MatrixConfig, out: Path) -> str:
             n_ref = default_steps(h)
             if n_ref not in (None, 1) and 1 in entries and n_ref in entries:  # averaging shows at 1 step
                 (ea, na, (la, ha)), (eb, nb, (lb, hb)) = entries[1], entries[n_ref]
-                sep = la > hb or lb > ha
-                verdict = "the 95% intervals do not overlap" if sep else "not distinguishable: the intervals overlap"
+                verdict = interval_verdict((la, ha), (lb, hb))
                 verdicts.append(f"- {s.name}: {h}@1 entered the column in {ea}/{na} episodes, {h}@{n_ref} in "
                                 f"{eb}/{nb}: {verdict}")  # fmt: skip
     if not lines:
