@@ -132,6 +132,39 @@ def test_sigkill_and_resume_ends_with_the_same_weights(tmp_path):
 
 
 @pytest.mark.slow
+def test_a_restored_train_state_continues_the_run_step_for_step(tmp_path):
+    """Resume as units: init_state from step 2 of a 4-step EMA run restores its optimizer, schedule, EMA and
+    step; two train_step calls on the run's batches 2 and 3 then give the weights and EMA of its step 4."""
+    from vla_adapter.data.chunking import collate
+    from vla_adapter.train import GlobalOrder, RankBatches, TrainConfig, init_state, make_accelerator, train_step
+
+    overrides = {"max_steps": 4, "save_every": 2, "keep_last": 2, "ema_decay": 0.9}
+    train_tiny.run(str(tmp_path), overrides, finetune="full")
+    cfg = TrainConfig(output_dir=str(tmp_path), batch_size=4, tracker="none", warmup_steps=2, **overrides)
+    torch.manual_seed(cfg.seed + 1)  # other initial weights: everything must come from the checkpoint
+    policy = train_tiny.make_policy("flow_inn", finetune="full")
+    accelerator = make_accelerator(cfg, policy)
+    step2, step4 = tmp_path / "checkpoints" / "step-000002", tmp_path / "checkpoints" / "step-000004"
+    state = init_state(policy, cfg, accelerator, step2, ckpt.read_json(step2 / "state.json"))
+    assert state.step == 2 and state.scheduler.last_epoch == 2
+    saved_ema = load_file(str(step2 / "ema.safetensors"))
+    assert saved_ema.keys() == state.ema.keys() and all(torch.equal(state.ema[k], v) for k, v in saved_ema.items())
+    assert state.optimizer.state_dict()["state"], "the optimizer's moments were not restored"
+
+    data = train_tiny.SyntheticFrames()
+    sampler = RankBatches(GlobalOrder(len(data), cfg.seed), cfg, 0, 1, state.step)
+    batches = iter(torch.utils.data.DataLoader(data, batch_sampler=sampler, collate_fn=collate))
+    policy.train()
+    for _ in range(2):
+        parts = train_step(policy, batches, state, cfg, accelerator, latest=step2)
+        assert torch.isfinite(torch.tensor(parts["loss"])) and "grad_norm" in parts
+    assert state.step == 4
+    params = dict(policy.named_parameters())
+    raw, ema = load_file(str(step4 / "raw.safetensors")), load_file(str(step4 / "ema.safetensors"))
+    assert all(torch.equal(params[k], v) for k, v in raw.items())
+    assert all(torch.equal(state.ema[k], v) for k, v in ema.items())
+
+
 def test_two_processes_match_one_process_with_the_same_global_batch(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT), "ACCELERATE_USE_CPU": "1"}
     accelerate = str(Path(sys.executable).parent / "accelerate")

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import random
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +28,7 @@ from safetensors.torch import load_file, save_file
 from vla_adapter import files
 
 PREFIX, TMP_PREFIX = "step-", ".tmp-step-"
+POLICY_WEIGHTS = "policy/model.safetensors"  # in a checkpoint: the weights VLAPolicy.from_pretrained loads
 
 
 def checkpoint_dirs(root: Path) -> list[Path]:
@@ -52,8 +54,8 @@ def damage(step_dir: Path) -> str | None:
                 files.read_json(path)
         except (SafetensorError, ValueError, OSError) as e:
             return f"{path.relative_to(step_dir)}: {str(e).splitlines()[0] if str(e) else type(e).__name__}"
-    if not (step_dir / "policy" / "model.safetensors").is_file():
-        return "policy/model.safetensors is missing"
+    if not (step_dir / POLICY_WEIGHTS).is_file():
+        return f"{POLICY_WEIGHTS} is missing"
     return None
 
 
@@ -153,3 +155,91 @@ def load_optimizer(optimizer, directory: Path) -> None:
         index, name = key.split(".", 1)
         state.setdefault(int(index), {})[name] = value
     optimizer.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+
+
+@dataclass
+class TrainState:
+    """What the training loop advances and a checkpoint restores (the weights live in the policy)."""
+
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LRScheduler
+    ema: dict[str, torch.Tensor] | None  # EMA of the trainable weights (fp32), None when EMA is off
+    step: int = 0  # optimizer steps taken
+
+
+def save_training(
+    root: Path, step: int, loss: float, *, accelerator, model, state: TrainState, train_config: dict,
+    global_batch: int, keep_last: int,
+) -> Path:  # fmt: skip
+    """Writes ``root/step-<step>`` (the layout in this module's docstring) atomically and keeps the last
+    ``keep_last``; every process calls it (each writes its RNG states). Returns the checkpoint's folder."""
+    is_main, rank = accelerator.is_main_process, accelerator.process_index
+    unwrapped = accelerator.unwrap_model(model)
+    tmp = tmp_dir(root, step)
+    if is_main:
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+    accelerator.wait_for_everyone()
+    write_json(tmp / f"rng_rank{rank}.json", rng_state())
+    # Every process takes part: under FSDP this gathers the whole weights on the main one (EMA, refused with
+    # FSDP, keeps its own full copy instead).
+    weights = accelerator.get_state_dict(model) if state.ema is None else None
+    if is_main:
+        if state.ema is not None:
+            save_tensors(trainable_state(unwrapped), tmp / "raw.safetensors")
+            save_tensors(state.ema, tmp / "ema.safetensors")
+            with swapped_in(unwrapped, state.ema):
+                unwrapped.save_pretrained(tmp / "policy")
+        else:
+            unwrapped.save_pretrained(tmp / "policy", state_dict=weights)
+        save_optimizer(state.optimizer, tmp)
+        write_json(
+            tmp / "state.json",
+            {
+                "step": step,
+                "samples_seen": step * global_batch,
+                "global_batch": global_batch,
+                "world_size": accelerator.num_processes,
+                "loss": loss,
+                "scheduler": state.scheduler.state_dict(),
+                "train": train_config,
+                "policy": unwrapped.config.to_dict(),
+            },
+        )
+    accelerator.wait_for_everyone()
+    return finalize(root, step, keep_last) if is_main else root / f"{PREFIX}{step:06d}"
+
+
+def restore_training(directory: Path, policy, state: TrainState, saved: dict, rank: int) -> None:
+    """Continues the run saved in ``directory`` (``saved``: its state.json): the trainable weights as trained
+    into ``policy``, the optimizer, the schedule, the EMA, process ``rank``'s RNG states and the step."""
+    load_into(policy, load_tensors(directory / ("raw.safetensors" if state.ema is not None else POLICY_WEIGHTS)))
+    load_optimizer(state.optimizer, directory)
+    state.scheduler.load_state_dict(saved["scheduler"])
+    if state.ema is not None:
+        state.ema = {k: v.float() for k, v in load_tensors(directory / "ema.safetensors").items()}
+    rng_file = directory / f"rng_rank{rank}.json"
+    if rng_file.is_file():
+        set_rng_state(read_json(rng_file))
+    state.step = saved["step"]
+
+
+class swapped_in:
+    """Temporarily puts ``weights`` (the EMA) into the model's parameters of the same names (for saving)."""
+
+    def __init__(self, model, weights: dict[str, torch.Tensor]):
+        self.model, self.weights, self.backup = model, weights, {}
+
+    def __enter__(self):
+        params = dict(self.model.named_parameters())
+        with torch.no_grad():
+            for name, value in self.weights.items():
+                self.backup[name] = params[name].detach().clone()
+                params[name].copy_(value)
+
+    def __exit__(self, *exc):
+        params = dict(self.model.named_parameters())
+        with torch.no_grad():
+            for name, value in self.backup.items():
+                params[name].copy_(value)
+        return False

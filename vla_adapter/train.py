@@ -320,29 +320,93 @@ def check_resume_compatible(
     return state
 
 
+def make_accelerator(cfg: TrainConfig, policy: VLAPolicy):
+    """The run's Accelerator: CPU without CUDA, bf16 where ``mixed_precision='auto'`` finds it, the tracker."""
+    from accelerate import Accelerator
+    from accelerate.utils import DistributedDataParallelKwargs
+
+    mp = cfg.mixed_precision
+    if mp == "auto":
+        mp = "bf16" if torch.cuda.is_available() and torch.cuda.is_bf16_supported() else "no"
+    return Accelerator(
+        cpu=not torch.cuda.is_available(),
+        mixed_precision=mp,
+        log_with=None if cfg.tracker == "none" else cfg.tracker,
+        project_dir=str(Path(cfg.output_dir) / "logs"),
+        # A trained backbone has parameters off the loss path (an untied LM head, layers past the deepest
+        # tap): DDP must not wait for their gradients.
+        kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=policy.config.finetune != "frozen")],
+    )
+
+
+def init_state(policy: VLAPolicy, cfg: TrainConfig, accelerator, resume_from: Path | None, saved: dict | None):
+    """AdamW over the policy's parameter groups, the warmup + cosine schedule and the EMA copy of the trainable
+    weights; from ``resume_from`` (its ``state.json`` read as ``saved``) all of them, the weights and this
+    process's RNG states are restored, so the run continues exactly."""
+    optimizer = torch.optim.AdamW(
+        policy.get_optim_params(), betas=cfg.betas, weight_decay=cfg.weight_decay, fused=fused_adamw(accelerator)
+    )
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(cfg))
+    trained = [(n, p) for n, p in policy.named_parameters() if p.requires_grad]
+    ema = {n: p.detach().clone().float() for n, p in trained} if cfg.ema_decay else None
+    state = ckpt.TrainState(optimizer, scheduler, ema)
+    if resume_from is not None:
+        ckpt.restore_training(resume_from, policy, state, saved, accelerator.process_index)
+    return state
+
+
+def train_step(model, batches, state, cfg: TrainConfig, accelerator, latest: Path | None) -> dict[str, float]:
+    """One optimizer step on ``cfg.grad_accum`` micro-batches drawn from ``batches``; advances ``state`` (optimizer,
+    schedule, EMA, step) and returns the loss terms averaged over the micro-batches, with the gradient norm.
+    Raises NonFiniteLoss / TrainingError (naming ``latest``, the last good checkpoint) before a bad update."""
+    step, rank, world = state.step, accelerator.process_index, accelerator.num_processes
+    unwrapped: VLAPolicy = accelerator.unwrap_model(model)
+    parts: dict[str, float] = {}
+    for micro in range(cfg.grad_accum):
+        batch = next(batches)
+        positions = micro_positions(step, micro, cfg, rank, world)
+        noise, t = sample_randomness(unwrapped.head, positions, cfg.seed, accelerator.device)
+        sync = micro == cfg.grad_accum - 1
+        with accelerator.no_sync(model) if not sync else contextlib.nullcontext(), accelerator.autocast():
+            out = model(batch, noise=noise, time=t)
+            loss = out["loss"]
+            # every rank learns if any rank's loss is bad ("sum": accelerate's reduce knows sum, mean, max)
+            bad = accelerator.reduce((~torch.isfinite(loss.detach())).float().reshape(1), "sum")
+            if bad.item() > 0:
+                raise NonFiniteLoss(
+                    f"non-finite loss ({loss.item()}) at step {step}; stopped without saving. "
+                    f"Last good checkpoint: {latest if latest else 'none'}"
+                )
+            accelerator.backward(loss / cfg.grad_accum)
+        for k, v in out.items():
+            parts[k] = parts.get(k, 0.0) + v.detach().float().item() / cfg.grad_accum
+    if cfg.grad_clip > 0:
+        norm = accelerator.clip_grad_norm_(model.parameters(), cfg.grad_clip)  # None under DeepSpeed
+        if norm is not None:
+            parts["grad_norm"] = float(norm)  # the same on every rank (gradients are synchronized)
+            if not math.isfinite(parts["grad_norm"]):
+                raise TrainingError(
+                    f"non-finite gradient norm at step {step}; stopped without saving. "
+                    f"Last good checkpoint: {latest if latest else 'none'}"
+                )
+    state.optimizer.step()
+    state.scheduler.step()
+    state.optimizer.zero_grad(set_to_none=True)
+    if state.ema is not None:
+        _ema_update(state.ema, unwrapped, cfg.ema_decay)
+    state.step = step + 1
+    return parts
+
+
 def train(policy: VLAPolicy, dataset, cfg: TrainConfig, collate_fn, *, accelerator=None) -> Path:
     """Trains ``policy`` on ``dataset`` (map-style; items collated by ``collate_fn`` into VLAPolicy batches).
 
     Returns the last checkpoint's folder. Raises TrainingError (one line) on bad set-ups and non-finite losses.
     """
-    from accelerate import Accelerator
-    from accelerate.utils import DistributedDataParallelKwargs, set_seed
+    from accelerate.utils import set_seed
 
     check_tracker(cfg.tracker)
-    if accelerator is None:
-        mp = cfg.mixed_precision
-        if mp == "auto":
-            mp = "bf16" if torch.cuda.is_available() and torch.cuda.is_bf16_supported() else "no"
-        tracker = None if cfg.tracker == "none" else cfg.tracker
-        accelerator = Accelerator(
-            cpu=not torch.cuda.is_available(),
-            mixed_precision=mp,
-            log_with=tracker,
-            project_dir=str(Path(cfg.output_dir) / "logs"),
-            # A trained backbone has parameters off the loss path (an untied LM head, layers past the deepest
-            # tap): DDP must not wait for their gradients.
-            kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=policy.config.finetune != "frozen")],
-        )
+    accelerator = accelerator or make_accelerator(cfg, policy)
     world, rank, is_main = accelerator.num_processes, accelerator.process_index, accelerator.is_main_process
     check_processes(world)
     if len(dataset) == 0:
@@ -352,33 +416,13 @@ def train(policy: VLAPolicy, dataset, cfg: TrainConfig, collate_fn, *, accelerat
     root = Path(cfg.output_dir) / "checkpoints"
     set_seed(cfg.seed + rank)
 
-    state = check_resume_compatible(resume_from, policy.config, cfg, world) if resume_from else None
+    saved = check_resume_compatible(resume_from, policy.config, cfg, world) if resume_from else None
     if cfg.ema_decay and accelerator.distributed_type.value in ("FSDP", "DEEPSPEED"):
         raise TrainingError("train.ema_decay is supported with DDP and one process, not with FSDP or DeepSpeed")
-    groups = policy.get_optim_params()
-    optimizer = torch.optim.AdamW(
-        groups, betas=cfg.betas, weight_decay=cfg.weight_decay, fused=fused_adamw(accelerator)
-    )
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(cfg))
-    ema = (
-        {n: p.detach().clone().float() for n, p in policy.named_parameters() if p.requires_grad}
-        if cfg.ema_decay
-        else None
-    )
-    start_step = 0
-    if resume_from is not None:
-        weights = resume_from / ("raw.safetensors" if cfg.ema_decay else "policy/model.safetensors")
-        ckpt.load_into(policy, ckpt.load_tensors(weights))
-        ckpt.load_optimizer(optimizer, resume_from)
-        scheduler.load_state_dict(state["scheduler"])
-        if ema is not None:
-            ema = {k: v.float() for k, v in ckpt.load_tensors(resume_from / "ema.safetensors").items()}
-        rng_file = resume_from / f"rng_rank{rank}.json"
-        if rng_file.is_file():
-            ckpt.set_rng_state(ckpt.read_json(rng_file))
-        start_step = state["step"]
+    state = init_state(policy, cfg, accelerator, resume_from, saved)
+    start_step = state.step
 
-    model, optimizer = accelerator.prepare(policy, optimizer)
+    model, state.optimizer = accelerator.prepare(policy, state.optimizer)
     data_rng = torch.Generator().manual_seed(cfg.seed)  # the loader's own: iter() draws nothing from the global RNG
     unwrapped: VLAPolicy = accelerator.unwrap_model(model)
     if unwrapped.config.finetune == "frozen" and cfg.feature_cache:  # the head trains on stored features
@@ -403,88 +447,26 @@ def train(policy: VLAPolicy, dataset, cfg: TrainConfig, collate_fn, *, accelerat
         )
 
     def save(step: int, last_loss: float) -> Path:
-        tmp = ckpt.tmp_dir(root, step)
-        if is_main:
-            shutil.rmtree(tmp, ignore_errors=True)
-            tmp.mkdir(parents=True)
-        accelerator.wait_for_everyone()
-        ckpt.write_json(tmp / f"rng_rank{rank}.json", ckpt.rng_state())
-        # Every process takes part: under FSDP this gathers the whole weights on the main one (EMA, refused with
-        # FSDP, keeps its own full copy instead).
-        weights = accelerator.get_state_dict(model) if ema is None else None
-        if is_main:
-            if ema is not None:
-                ckpt.save_tensors(ckpt.trainable_state(unwrapped), tmp / "raw.safetensors")
-                ckpt.save_tensors(ema, tmp / "ema.safetensors")
-                with _swapped(unwrapped, ema):
-                    unwrapped.save_pretrained(tmp / "policy")
-            else:
-                unwrapped.save_pretrained(tmp / "policy", state_dict=weights)
-            ckpt.save_optimizer(optimizer, tmp)
-            ckpt.write_json(
-                tmp / "state.json",
-                {
-                    "step": step,
-                    "samples_seen": step * global_batch,
-                    "global_batch": global_batch,
-                    "world_size": world,
-                    "loss": last_loss,
-                    "scheduler": scheduler.state_dict(),
-                    "train": dataclasses.asdict(cfg),
-                    "policy": unwrapped.config.to_dict(),
-                },
-            )
-        accelerator.wait_for_everyone()
-        final = ckpt.finalize(root, step, cfg.keep_last) if is_main else root / f"{ckpt.PREFIX}{step:06d}"
+        path = ckpt.save_training(
+            root, step, last_loss, accelerator=accelerator, model=model, state=state,
+            train_config=dataclasses.asdict(cfg), global_batch=global_batch, keep_last=cfg.keep_last,
+        )  # fmt: skip
         if is_main:
             drop_replaced(cfg)
         accelerator.wait_for_everyone()
-        return final
+        return path
 
     model.train()
     bar = tqdm(total=cfg.max_steps, initial=start_step, disable=not is_main, desc="train", dynamic_ncols=True)
     batches = iter(loader)
     last = latest = resume_from
     t0, loss_value = time.perf_counter(), float("nan")
-    for step in range(start_step, cfg.max_steps):
-        parts: dict[str, float] = {}
-        for micro in range(cfg.grad_accum):
-            batch = next(batches)
-            noise, t = sample_randomness(
-                unwrapped.head, micro_positions(step, micro, cfg, rank, world), cfg.seed, accelerator.device
-            )
-            sync = micro == cfg.grad_accum - 1
-            with accelerator.no_sync(model) if not sync else contextlib.nullcontext(), accelerator.autocast():
-                out = model(batch, noise=noise, time=t)
-                loss = out["loss"]
-                # every rank learns if any rank's loss is bad ("sum": accelerate's reduce knows sum, mean, max)
-                bad = accelerator.reduce((~torch.isfinite(loss.detach())).float().reshape(1), "sum")
-                if bad.item() > 0:
-                    raise NonFiniteLoss(
-                        f"non-finite loss ({loss.item()}) at step {step}; stopped without saving. "
-                        f"Last good checkpoint: {latest if latest else 'none'}"
-                    )
-                accelerator.backward(loss / cfg.grad_accum)
-            for k, v in out.items():
-                parts[k] = parts.get(k, 0.0) + v.detach().float().item() / cfg.grad_accum
-        if cfg.grad_clip > 0:
-            norm = accelerator.clip_grad_norm_(model.parameters(), cfg.grad_clip)  # None under DeepSpeed
-            if norm is not None:
-                parts["grad_norm"] = float(norm)  # the same on every rank (gradients are synchronized)
-                if not math.isfinite(parts["grad_norm"]):
-                    raise TrainingError(
-                        f"non-finite gradient norm at step {step}; stopped without saving. "
-                        f"Last good checkpoint: {latest if latest else 'none'}"
-                    )
-        optimizer.step()
-        scheduler.step()
-        optimizer.zero_grad(set_to_none=True)
-        if ema is not None:
-            _ema_update(ema, unwrapped, cfg.ema_decay)
+    while state.step < cfg.max_steps:
+        parts = train_step(model, batches, state, cfg, accelerator, latest)
         loss_value = accelerator.reduce(torch.tensor([parts["loss"]], device=accelerator.device), "mean").item()
-        done = step + 1
+        done = state.step
         rate = (done - start_step) / (time.perf_counter() - t0)
-        lr = scheduler.get_last_lr()[-1]
+        lr = state.scheduler.get_last_lr()[-1]
         bar.set_postfix(loss=f"{loss_value:.4f}", lr=f"{lr:.2e}", steps_per_s=f"{rate:.2f}")
         bar.update(1)
         if cfg.tracker != "none" and (done % cfg.log_every == 0 or done == cfg.max_steps):
@@ -553,27 +535,6 @@ def plot_loss(logs: Path) -> Path | None:
     fig.savefig(out, dpi=100)
     plt.close(fig)
     return out
-
-
-class _swapped:
-    """Temporarily puts the EMA weights into the model (for saving)."""
-
-    def __init__(self, model, weights: dict[str, torch.Tensor]):
-        self.model, self.weights, self.backup = model, weights, {}
-
-    def __enter__(self):
-        params = dict(self.model.named_parameters())
-        with torch.no_grad():
-            for name, value in self.weights.items():
-                self.backup[name] = params[name].detach().clone()
-                params[name].copy_(value)
-
-    def __exit__(self, *exc):
-        params = dict(self.model.named_parameters())
-        with torch.no_grad():
-            for name, value in self.backup.items():
-                params[name].copy_(value)
-        return False
 
 
 @torch.no_grad()
