@@ -10,16 +10,8 @@ import torch
 
 from tests.train_tiny import make_policy
 from vla_adapter.cli import main as cli_main
-from vla_adapter.evaluate import (
-    EPISODES_FILE,
-    evaluate,
-    policy_observation,
-    read_episodes,
-    state_layout,
-    summarize,
-    wilson_interval,
-    write_tables,
-)
+from vla_adapter.evaluate import EPISODES_FILE, evaluate, policy_observation, read_episodes, state_layout
+from vla_adapter.results import summarize, wilson_interval, write_tables
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 MW_IMAGE = ["observation.images.image"]

@@ -2,8 +2,8 @@
 
 import csv
 
-from vla_adapter.evaluate import wilson_interval
 from vla_adapter.learning_curve import run_checkpoints, write_curve
+from vla_adapter.results import wilson_interval
 
 
 def test_run_checkpoints_in_step_order(tmp_path):

@@ -10,19 +10,8 @@ from pathlib import Path
 import pytest
 
 from vla_adapter.evaluate import EPISODES_FILE
-from vla_adapter.matrix import (
-    MatrixConfig,
-    SuiteSpec,
-    check_heads,
-    check_suites,
-    compare,
-    head_steps,
-    preset,
-    run_matrix,
-    sides_taken,
-    write_manifest,
-    write_results,
-)
+from vla_adapter.matrix import MatrixConfig, SuiteSpec, check_heads, check_suites, preset, run_matrix, write_manifest
+from vla_adapter.results import compare, head_steps, sides_taken, write_results
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

@@ -73,8 +73,9 @@ def _eval(args) -> int:
 
         if not looks_like_hub_id(args.checkpoint):
             raise FileNotFoundError(f"checkpoint directory {args.checkpoint!r} does not exist")
-    from vla_adapter.evaluate import evaluate, parse_eval_suite, summarize, write_tables
+    from vla_adapter.evaluate import evaluate, parse_eval_suite
     from vla_adapter.learning_curve import run_checkpoints
+    from vla_adapter.results import summarize, write_tables
 
     parse_eval_suite(args.suite, tasks)  # unknown suite / task: before the policy loads
     run = args.policy_server is None and Path(args.checkpoint).is_dir()
@@ -97,8 +98,9 @@ def _eval_run(args, tasks, steps) -> int:
     """Every checkpoint of a run on the same episodes: the learning curve (see learning_curve.py)."""
     from pathlib import Path
 
-    from vla_adapter.evaluate import evaluate, summarize
+    from vla_adapter.evaluate import evaluate
     from vla_adapter.learning_curve import run_checkpoints, write_curve
+    from vla_adapter.results import summarize
 
     rows = []
     for train_step, policy_dir in run_checkpoints(args.checkpoint):

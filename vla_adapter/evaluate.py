@@ -2,7 +2,7 @@
 
     evaluate("outputs/libero_flow_inn/checkpoints/step-003000/policy", "libero_object", tasks=[0, 1],
              episodes_per_task=10, steps=[1, 2, 4, 10], out_dir="eval/flow_inn")
-    rows = summarize("eval/flow_inn"); write_tables(rows, "eval/flow_inn")
+    rows = summarize("eval/flow_inn"); write_tables(rows, "eval/flow_inn")   # vla_adapter.results
 
 Protocol (the constants live in ``envs/libero.py`` and ``envs/metaworld.py``):
 
@@ -32,10 +32,8 @@ instability, a non-finite action) records the episode as a failure with the erro
 
 from __future__ import annotations
 
-import csv
 import hashlib
 import json
-import math
 import os
 import sys
 import time
@@ -408,68 +406,3 @@ def _write_video(frames: list[list[np.ndarray]], path: Path, fps: int) -> str:
 
 
 # ---------------------------------------------------------------- summary
-def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """The 95% Wilson score interval of a success rate (sensible at 0 and n successes, unlike the normal one)."""
-    if n == 0:
-        return 0.0, 1.0
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-    return max(0.0, min(p, centre - half)), min(1.0, max(p, centre + half))  # p inside, despite rounding
-
-
-def summarize(out_dir: str | Path) -> list[dict]:
-    """One row per (suite, head, num_steps): episodes, successes, success rate with its 95% Wilson interval,
-    errors, mean and p95 policy latency per chunk (ms), and the backbone's share of that latency (the rest is
-    the head's sampling loop and the normalizer)."""
-    groups: dict[tuple, list[dict]] = {}
-    for rec in read_episodes(out_dir):
-        groups.setdefault((rec["suite"], rec["head"], rec["num_steps"]), []).append(rec)
-    rows = []
-    for (suite, head, n), recs in sorted(groups.items()):
-        k = sum(bool(r["success"]) for r in recs)
-        lo, hi = wilson_interval(k, len(recs))
-        ms = [m for r in recs for m in r.get("policy_ms_per_chunk") or []]
-        backbone = [m for r in recs for m in r.get("backbone_ms_per_chunk") or []]
-        share = float(np.sum(backbone) / np.sum(ms)) if ms and len(backbone) == len(ms) else None
-        rows.append({
-            "suite": suite, "head": head, "num_steps": n, "episodes": len(recs), "successes": k,
-            "success_rate": k / len(recs), "ci95_low": lo, "ci95_high": hi,
-            "errors": sum(r.get("error") is not None for r in recs),
-            "latency_ms_mean": float(np.mean(ms)) if ms else None,
-            "latency_ms_p95": float(np.percentile(ms, 95)) if ms else None,
-            "backbone_share": share,
-        })  # fmt: skip
-    return rows
-
-
-def write_tables(rows: list[dict], out_dir: str | Path) -> tuple[Path, Path]:
-    """``out_dir/summary.md`` and ``out_dir/summary.csv`` from ``summarize``'s rows."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    csv_path, md_path = out / "summary.csv", out / "summary.md"
-    fields = list(rows[0]) if rows else ["suite", "head", "num_steps", "episodes", "successes", "success_rate"]
-    with open(csv_path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=fields)
-        w.writeheader()
-        w.writerows(rows)
-
-    def ms(v) -> str:
-        return "-" if v is None else f"{v:.1f}"
-
-    def pct(v) -> str:
-        return "-" if v is None else f"{100 * v:.0f}%"
-
-    lines = [
-        "| suite | head | steps | episodes | success (95% CI) | errors | latency/chunk mean ms | p95 ms "
-        "| backbone share |",
-        "|---|---|---:|---:|---|---:|---:|---:|---:|",
-    ]
-    for r in rows:
-        rate = f"{100 * r['success_rate']:.1f}% [{100 * r['ci95_low']:.1f}, {100 * r['ci95_high']:.1f}]"
-        lines.append(
-            f"| {r['suite']} | {r['head']} | {r['num_steps']} | {r['episodes']} | {rate} | {r['errors']} | "
-            f"{ms(r['latency_ms_mean'])} | {ms(r['latency_ms_p95'])} | {pct(r.get('backbone_share'))} |"
-        )
-    md_path.write_text("\n".join(lines) + "\n")
-    return md_path, csv_path
