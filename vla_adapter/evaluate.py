@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from vla_adapter import files
-from vla_adapter.envs import parse_suite
+from vla_adapter.envs import episode_seed, parse_suite
 
 EPISODES_FILE = "episodes.jsonl"
 SETTINGS_FILE = "eval_settings.json"  # what every episode of an output folder shares: checkpoint digest, settings
@@ -360,7 +360,7 @@ def evaluate(
                         env_task = task
                     limit = max_steps or env.max_steps
                     rec["max_steps"] = limit
-                    torch.manual_seed(seed * 100_003 + i)  # the heads' noise, reproducible per episode
+                    torch.manual_seed(episode_seed(seed, i))  # the heads' noise, reproducible per episode
                     rec.update(run_episode(policy, env, i, n, limit, append, frames), error=None)
                 except Exception as e:  # noqa: BLE001 - recorded, and the run goes on
                     rec.update(success=False, error=f"{type(e).__name__}: {e}")

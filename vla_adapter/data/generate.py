@@ -40,6 +40,7 @@ import numpy as np
 
 from vla_adapter import files
 from vla_adapter.data.writer import LeRobotWriter, atomic_write_text
+from vla_adapter.envs import episode_seed
 from vla_adapter.envs import parse_suite as envs_parse_suite
 
 LIBERO_EXPERTS = ("libero_object",)  # suites with a scripted expert
@@ -158,7 +159,7 @@ def _libero_attempts(
         attempt, kept = first_attempt, 0
         while kept < need and attempt < max_attempts:
             init_index = (seed + attempt) % len(env.task.init_states)
-            noise_seed = seed * 100_003 + task * 1_009 + attempt  # per attempt: a resumed run draws the same
+            noise_seed = episode_seed(seed, attempt, task)
             frames, success, _ = rollout_libero(env, expert, init_index, noise=noise, noise_seed=noise_seed)
             meta = {"task_id": task, "attempt": attempt, "init_state_index": init_index}
             if noise:
@@ -337,8 +338,7 @@ def generate(
             rec["instruction"] = instruction(task)
             while len(kept[str(task)]) < episodes_per_task and rec["attempts"] < max_attempts:
                 attempt = rec["attempts"]
-                # per attempt, so a resumed run draws what an uninterrupted one would
-                noise_seed = seed * 100_003 + attempt
+                noise_seed = episode_seed(seed, attempt)  # Meta-World tasks are names: task index 0
                 position, mode = paired_attempt(attempt) if paired else (attempt, "left")
                 frames, success, _ = rollout_metaworld(env, position, noise, noise_seed, mode)
                 meta = {"task_id": task, "attempt": attempt, "variation": position % 50, "noise_seed": noise_seed}

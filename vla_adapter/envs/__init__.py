@@ -21,6 +21,13 @@ def rendering_defaults() -> None:
     os.environ.setdefault("MPLCONFIGDIR", str(cache_dir() / "matplotlib"))  # matplotlib, imported by the simulators
 
 
+def episode_seed(seed: int, episode: int, task: int = 0) -> int:
+    """The seed of one episode's randomness (a generator attempt's action noise, an evaluation episode's head
+    noise): a function of the run's seed, the task index and the episode only, so a resumed or reordered run
+    draws what an uninterrupted one would."""
+    return seed * 100_003 + task * 1_009 + episode
+
+
 def parse_suite(suite: str, tasks: list[int] | None) -> tuple[str, list]:
     """('libero', [task ids]) or ('metaworld', [task names]); one-line errors before any heavy work."""
     if suite.startswith("metaworld:"):
