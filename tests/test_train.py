@@ -131,7 +131,6 @@ def test_sigkill_and_resume_ends_with_the_same_weights(tmp_path):
     assert all(torch.equal(ref[k], got[k]) for k in ref)
 
 
-@pytest.mark.slow
 def test_a_restored_train_state_continues_the_run_step_for_step(tmp_path):
     """Resume as units: init_state from step 2 of a 4-step EMA run restores its optimizer, schedule, EMA and
     step; two train_step calls on the run's batches 2 and 3 then give the weights and EMA of its step 4."""
@@ -153,7 +152,8 @@ def test_a_restored_train_state_continues_the_run_step_for_step(tmp_path):
 
     data = train_tiny.SyntheticFrames()
     sampler = RankBatches(GlobalOrder(len(data), cfg.seed), cfg, 0, 1, state.step)
-    batches = iter(torch.utils.data.DataLoader(data, batch_sampler=sampler, collate_fn=collate))
+    loader = torch.utils.data.DataLoader(data, batch_sampler=sampler, collate_fn=collate, generator=torch.Generator())
+    batches = iter(loader)  # as train() builds it: iter() draws nothing from the restored global RNG
     policy.train()
     for _ in range(2):
         parts = train_step(policy, batches, state, cfg, accelerator, latest=step2)
@@ -165,6 +165,7 @@ def test_a_restored_train_state_continues_the_run_step_for_step(tmp_path):
     assert all(torch.equal(state.ema[k], v) for k, v in ema.items())
 
 
+@pytest.mark.slow
 def test_two_processes_match_one_process_with_the_same_global_batch(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT), "ACCELERATE_USE_CPU": "1"}
     accelerate = str(Path(sys.executable).parent / "accelerate")

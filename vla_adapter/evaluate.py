@@ -403,6 +403,3 @@ def _write_video(frames: list[list[np.ndarray]], path: Path, fps: int) -> str:
     path.parent.mkdir(parents=True, exist_ok=True)
     encode_video(video, path, fps, gop=fps)
     return str(path)
-
-
-# ---------------------------------------------------------------- summary

@@ -143,12 +143,14 @@ def sample_randomness(head, positions: range, seed: int, device) -> tuple[torch.
     return torch.cat(noises).to(device), torch.cat(times).to(device)
 
 
-def fused_adamw(accelerator) -> bool:
-    """AdamW's fused kernel (all tensors in one pass) where torch has it and the launch keeps plain parameters
-    (one process or DDP, CPU or CUDA). Measured with a ~1.2 M-parameter CPU head (116 tensors) at batch 32: a
-    training step of 95-100 ms against 113-116 ms with the per-tensor loop; the weights differ in rounding only."""
+def fused_adamw(accelerator) -> bool | None:
+    """True (AdamW's fused kernel, all tensors in one pass) where the launch keeps plain parameters on CPU or CUDA
+    (one process or DDP); else None, torch's own choice (False would force the slowest, per-tensor path).
+    Measured with a ~1.2 M-parameter CPU head (116 tensors) at batch 32: a training step of 95-100 ms against
+    113-116 ms with torch's default; the weights differ in rounding only. A resumed run keeps the setting its
+    checkpoint's optimizer groups record."""
     plain = accelerator.distributed_type.value in ("NO", "MULTI_CPU", "MULTI_GPU")
-    return plain and accelerator.device.type in ("cpu", "cuda")
+    return True if plain and accelerator.device.type in ("cpu", "cuda") else None
 
 
 def lr_lambda(cfg: TrainConfig):

@@ -23,8 +23,9 @@ def rendering_defaults() -> None:
 
 def episode_seed(seed: int, episode: int, task: int = 0) -> int:
     """The seed of one episode's randomness (a generator attempt's action noise, an evaluation episode's head
-    noise): a function of the run's seed, the task index and the episode only, so a resumed or reordered run
-    draws what an uninterrupted one would."""
+    noise): a function of the run's seed, the episode and ``task`` only, so a resumed or reordered run draws what
+    an uninterrupted one would. The LIBERO generator passes the task id; the Meta-World generator and the
+    evaluator leave it at 0 (episode i then has the same noise seed in every task)."""
     return seed * 100_003 + task * 1_009 + episode
 
 
