@@ -1,6 +1,6 @@
 """``make eval``: the heads compared by inference step count, from a clean checkout, on this machine's CPUs.
 
-    vla-adapter eval-matrix --preset full     # make eval: Meta-World + libero_object, ~60 min on 2 cores (data cached)
+    vla-adapter eval-matrix --preset full     # make eval: Meta-World + libero_object (4 heads: 76 min on 2 cores)
     vla-adapter eval-matrix --preset quick    # make eval-quick: a small Meta-World matrix (not re-timed at 1000 steps)
     vla-adapter eval-matrix --preset multimodal  # make eval-multimodal: reach-around-v3, two-strategy demos + control
 
@@ -133,6 +133,8 @@ def recipe_config(spec: SuiteSpec, head: str, runs: Path, seed: int):
     for key, value in spec.overrides.items():
         apply_override(cfg, key, value)
     apply_override(cfg, "train.output_dir", str(runs / f"{spec.name}_{head}"))
+    if not cfg.train.feature_cache_dir:  # one cache per backbone and data set for every head (keyed, safe to share)
+        apply_override(cfg, "train.feature_cache_dir", str(runs / "feature_cache"))
     apply_override(cfg, "train.seed", seed)
     apply_override(cfg, "policy.seed", seed)
     return cfg
@@ -142,17 +144,21 @@ SETTINGS_FILE = "matrix_settings.json"  # beside checkpoints/: the recipe settin
 
 
 def run_settings(cfg) -> dict:
-    """What must match for a run folder to be reused or resumed (the whole recipe, less the resume flags)."""
-    settings = dataclasses.asdict(cfg)
-    for flag in ("resume", "overwrite"):
-        settings["train"].pop(flag, None)
+    """What must match for a run folder to be reused or resumed (the whole recipe, less the resume flags and
+    where the feature cache lives: a cache is found by its key, so its folder changes no result)."""
+    return _comparable(dataclasses.asdict(cfg))
+
+
+def _comparable(settings: dict) -> dict:
+    for name in ("resume", "overwrite", "feature_cache_dir"):  # also out of files written before it was dropped
+        settings["train"].pop(name, None)
     return json.loads(json.dumps(settings))  # tuples -> lists, as read back from the file
 
 
 def check_run_folder(cfg) -> None:
     """One-line refusal when a run folder holds a run of other settings (before any heavy work)."""
     path = Path(cfg.train.output_dir) / SETTINGS_FILE
-    if path.is_file() and files.read_json(path) != run_settings(cfg):
+    if path.is_file() and _comparable(files.read_json(path)) != run_settings(cfg):
         raise ValueError(
             f"{cfg.train.output_dir} holds a run trained with other settings (see {path}); delete it, or pass "
             "another --runs folder"
