@@ -103,6 +103,30 @@ def test_reach_around_needs_a_side_and_its_expert_takes_either():
         env.reset(0, "up")
 
 
+def test_the_one_rollout_stops_at_success_at_failure_at_the_limit_and_when_the_actor_is_done():
+    """envs.rollout, the loop of the generators, the evaluator and replay, on the real detour task: the expert
+    stops at its first success, going straight stops when the column is entered, max_steps and act() -> None
+    stop it too; on_step sees the chosen action, the env gets the perturbed one."""
+    from vla_adapter.envs import rollout
+
+    env = MetaWorldEnv("reach-around-v3")
+    success, full = rollout(env, lambda obs, i: env.expert_action(), 0, env.max_steps, mode="right")
+    assert success and env.elapsed_steps == full < env.max_steps and not env.failed and env.passed_side == "right"
+    seen, executed, step = [], [], env.step
+    env.step = lambda a, render=True: executed.append(np.array(a)) or step(a, render)
+    success, steps = rollout(env, lambda obs, i: env.expert_action(), 0, env.max_steps, mode="right",
+                             on_step=lambda obs, a: seen.append(a), perturb=lambda a: 0.5 * a)  # fmt: skip
+    env.step = step
+    assert success and full < steps == len(seen) == len(executed)  # at half speed, later
+    np.testing.assert_allclose(np.stack(executed), 0.5 * np.stack(seen))
+    success, steps = rollout(env, lambda obs, i: _straight_to_goal(env.raw_obs), 0, env.max_steps)
+    assert not success and env.failed and steps == env.elapsed_steps < 80  # stopped in the column
+    assert rollout(env, lambda obs, i: env.expert_action(), 0, 5) == (False, 5)
+    assert rollout(env, lambda obs, i: None if i == 3 else env.expert_action(), 0, 50) == (False, 3)
+    assert env.environment_state().shape == (0,)
+    env.close()
+
+
 def test_multimodal_generation_records_each_episodes_side(tmp_path):
     gen = generate("metaworld:reach-around-v3", 6, tmp_path / "mm", resolution=0, progress=False, multimodal=True)
     eps = [json.loads(line) for line in (tmp_path / "mm" / "meta" / "episodes.jsonl").read_text().splitlines()]

@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from vla_adapter import files
-from vla_adapter.envs import episode_seed, parse_suite
+from vla_adapter.envs import episode_seed, parse_suite, rollout
 
 EPISODES_FILE = "episodes.jsonl"
 SETTINGS_FILE = "eval_settings.json"  # what every episode of an output folder shares: checkpoint digest, settings
@@ -199,17 +199,18 @@ def _append(path: Path, rec: dict) -> None:
 # ---------------------------------------------------------------- one episode
 def run_episode(policy, env, episode: int, num_steps: int, max_steps: int, append_object_state: bool,
                 video_frames: list | None = None) -> dict:  # fmt: skip
-    """One closed-loop episode: {success, env_steps, sim_steps, policy_ms_per_chunk}."""
+    """One closed-loop episode through ``envs.rollout``: {success, env_steps, sim_steps, policy_ms_per_chunk}."""
     import torch
 
     cfg = policy.config
     policy.reset()
-    obs = env.reset(episode)  # LIBERO: init state `episode` + the settling steps; Meta-World: positions mod 50
     chunk_ms: list[float] = []
     backbone_ms: list[float] = []
-    success, steps = False, 0
-    while steps < max_steps and not success:
-        if steps % cfg.n_action_steps == 0:  # the queue is empty: the policy reads this observation
+    batch = None
+
+    def act(obs: dict, step: int) -> np.ndarray:
+        nonlocal batch
+        if step % cfg.n_action_steps == 0:  # the queue is empty: the policy reads this observation
             batch = policy_observation(obs, env, cfg.image_keys, append_object_state)
             t0 = time.perf_counter()
             with torch.no_grad():
@@ -220,14 +221,18 @@ def run_episode(policy, env, episode: int, num_steps: int, max_steps: int, appen
             action = policy.select_action(batch, num_steps=num_steps)  # popped from the queue; batch unused
         action = action[0].float().cpu().numpy()
         if not np.isfinite(action).all():
-            raise ValueError(f"policy returned a non-finite action at step {steps}: {action.tolist()}")
-        if video_frames is not None:
-            video_frames.append([obs[k] for k in cfg.image_keys])
-        render = video_frames is not None or (steps + 1) % cfg.n_action_steps == 0
-        obs, _, success, _ = env.step(action, render=render)
-        steps += 1
-        if getattr(env, "failed", False):  # lost for good (a detour task's column entered): no need to go on
-            break
+            raise ValueError(f"policy returned a non-finite action at step {step}: {action.tolist()}")
+        return action
+
+    def record(obs: dict, action: np.ndarray) -> None:
+        video_frames.append([obs[k] for k in cfg.image_keys])
+
+    # LIBERO: init state `episode` + the settling steps; Meta-World: positions mod 50. Cameras are rendered
+    # where the policy reads the observation (chunk boundaries), or every step for a video.
+    success, steps = rollout(
+        env, act, episode, max_steps, on_step=None if video_frames is None else record,
+        render_at=lambda step: video_frames is not None or step % cfg.n_action_steps == 0,
+    )  # fmt: skip
     # a detour task: the side it passed the column on, and whether it entered it
     side = {"side": env.passed_side, "entered": bool(env.failed)} if hasattr(env, "passed_side") else {}
     return {

@@ -40,7 +40,7 @@ import numpy as np
 
 from vla_adapter import files
 from vla_adapter.data.writer import LeRobotWriter, atomic_write_text
-from vla_adapter.envs import episode_seed
+from vla_adapter.envs import episode_seed, rollout
 from vla_adapter.envs import parse_suite as envs_parse_suite
 
 LIBERO_EXPERTS = ("libero_object",)  # suites with a scripted expert
@@ -92,24 +92,31 @@ def _stack(frames: list[dict]) -> dict[str, np.ndarray]:
 def rollout_libero(
     env, expert, init_index: int, noise: float = 0.0, noise_seed: int = 0
 ) -> tuple[dict | None, bool, int]:
-    """One expert episode: (frames or None, success, steps).
+    """One expert episode through ``envs.rollout``: (frames or None, success, steps).
 
     ``noise`` > 0 (DART-style): the executed motion (the 6 end-effector deltas) gets Gaussian noise of that std,
     the recorded action is the expert's own; the expert reads the perturbed state at the next step, so the data
     show corrections back to the task from states a slightly imprecise policy reaches."""
     rng = np.random.default_rng(noise_seed)
-    obs = env.reset(init_index)
-    expert.reset(env)
-    frames, steps = [], 0
-    while steps < env.max_steps and not expert.done:
-        action = expert.act(env).astype(np.float32)
+    frames = []
+
+    def act(obs: dict, step: int) -> np.ndarray | None:
+        if step == 0:
+            expert.reset(env)
+        return None if expert.done else expert.act(env).astype(np.float32)
+
+    def record(obs: dict, action: np.ndarray) -> None:
         frames.append({**obs, "action": action, "observation.environment_state": env.environment_state()})
+
+    def perturb(action: np.ndarray) -> np.ndarray:
         executed = action.copy()
-        if noise:
-            executed[:6] = np.clip(executed[:6] + rng.normal(0.0, noise, 6), -1.0, 1.0)
-        obs, _, _, _ = env.step(executed)
-        steps += 1
-    success = bool(env.env.env._check_success())  # the benchmark's check, in the final state (after release)
+        executed[:6] = np.clip(executed[:6] + rng.normal(0.0, noise, 6), -1.0, 1.0)
+        return executed
+
+    # the expert finishes its release: success is the benchmark's check in the final state, not at first contact
+    _, steps = rollout(env, act, init_index, env.max_steps, stop_on_success=False, on_step=record,
+                       perturb=perturb if noise else None)  # fmt: skip
+    success = bool(env.env.env._check_success())
     return (_stack(frames) if frames else None), success, steps
 
 
@@ -122,17 +129,15 @@ def rollout_metaworld(env, episode: int, noise: float, noise_seed: int = 0, mode
     IMPORTANT: the expert's action is recorded unclipped (the env clips it): a policy that undershoots a
     saturated command by some margin still executes it at full strength. Trained on the clipped actions, the
     metaworld preset's flow_inn@1 fell from 9/13 to 0/13 on push and 13/13 to 7/13 on drawer-close."""
-    obs = env.reset(episode, mode)
     rng = np.random.default_rng(noise_seed)
-    frames, steps, success = [], 0, False
-    while steps < env.max_steps and not success and not env.failed:  # failed: a detour task's column entered
-        action = env.expert_action()
-        executed = action
-        if noise:
-            executed = np.clip(action + rng.normal(0.0, noise, action.shape), -1.0, 1.0).astype(np.float32)
-        frames.append({**obs, "action": action})
-        obs, _, success, _ = env.step(executed)
-        steps += 1
+    frames = []
+
+    def perturb(action: np.ndarray) -> np.ndarray:
+        return np.clip(action + rng.normal(0.0, noise, action.shape), -1.0, 1.0).astype(np.float32)
+
+    success, steps = rollout(env, lambda obs, step: env.expert_action(), episode, env.max_steps,
+                             on_step=lambda obs, action: frames.append({**obs, "action": action}),
+                             perturb=perturb if noise else None, mode=mode)  # fmt: skip
     return (_stack(frames) if frames else None), success, steps
 
 

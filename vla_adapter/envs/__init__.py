@@ -1,10 +1,19 @@
-"""Simulator wrappers (LIBERO, Meta-World) that build offline and emit the dataset's observation keys.
+"""Simulator wrappers (LIBERO, Meta-World) that build offline and emit the dataset's observation keys, the
+contract they share (``Env``) and the one closed loop over it (``rollout``): the generators' experts, the
+evaluator's policies and the replay check all run through it.
 
 Importing this package is cheap: each simulator is imported inside its module's functions.
 """
 
+from __future__ import annotations
+
 import os
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING, Protocol
+
+if TYPE_CHECKING:
+    import numpy as np
 
 _ROOT = Path(__file__).resolve().parents[2]
 
@@ -51,3 +60,61 @@ def parse_suite(suite: str, tasks: list[int] | None) -> tuple[str, list]:
         )
     ids = list(range(benchmark_suite(suite).n_tasks)) if tasks is None else check_task_ids(suite, list(tasks))
     return "libero", ids
+
+
+class Env(Protocol):
+    """What ``LiberoEnv`` and ``MetaWorldEnv`` share. Observations are dicts of the dataset's keys (numpy images,
+    ``observation.state``, ``task``)."""
+
+    max_steps: int  # the suite's episode limit (policy / expert steps, LIBERO's settling steps not counted)
+    fps: int  # control rate (videos, datasets)
+    failed: bool  # lost for good this episode (a detour task's column entered); False where that cannot happen
+
+    def reset(self, episode: int) -> dict: ...  # start ``episode`` (LIBERO init state / Meta-World positions)
+
+    def step(self, action: np.ndarray, render: bool = True) -> tuple[dict, float, bool, dict]: ...  # done = success
+
+    def environment_state(self) -> np.ndarray: ...  # privileged state, one implementation each (Meta-World: empty)
+
+    @property
+    def elapsed_steps(self) -> int: ...  # simulator steps since reset
+
+    def close(self) -> None: ...
+
+
+def _always(step: int) -> bool:
+    return True
+
+
+def rollout(
+    env: Env,
+    act: Callable[[dict, int], np.ndarray | None],
+    episode: int,
+    max_steps: int,
+    *,
+    stop_on_success: bool = True,
+    render_at: Callable[[int], bool] = _always,
+    on_step: Callable[[dict, np.ndarray], None] | None = None,
+    perturb: Callable[[np.ndarray], np.ndarray] | None = None,
+    **reset_kwargs,
+) -> tuple[bool, int]:
+    """The one closed loop: ``env.reset(episode, **reset_kwargs)``, then ``act(obs, step)`` every step (an
+    expert returns None when it is done) until ``max_steps``, success (unless ``stop_on_success`` is off: the
+    LIBERO expert finishes its release and the generator checks success in the final state) or ``env.failed``.
+    ``on_step(obs, action)`` sees each observation with the action chosen on it (the generator records the
+    frame, the evaluator a video frame); ``perturb(action)`` is what is executed instead (DART noise: the data
+    keep the expert's action); ``render_at(step)`` whether the observation after ``step`` steps needs the
+    cameras. Returns (the last step's success, steps)."""
+    obs, success, step = env.reset(episode, **reset_kwargs), False, 0
+    while step < max_steps and not (stop_on_success and success):
+        action = act(obs, step)
+        if action is None:
+            break
+        if on_step is not None:
+            on_step(obs, action)
+        executed = action if perturb is None else perturb(action)
+        obs, _, success, _ = env.step(executed, render=render_at(step + 1))
+        step += 1
+        if env.failed:
+            break
+    return success, step

@@ -140,9 +140,10 @@ def get_task(suite: str, task_id: int) -> LiberoTask:
 
 
 class LiberoEnv:
-    """One LIBERO task. ``resolution=None`` builds it without cameras (fast rollouts, no images)."""
+    """One LIBERO task (an ``envs.Env``). ``resolution=None`` builds it without cameras (fast rollouts, no images)."""
 
     fps = CONTROL_HZ
+    failed = False  # no LIBERO episode is lost before its time runs out
 
     def __init__(
         self,

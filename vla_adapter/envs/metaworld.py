@@ -80,7 +80,8 @@ def flip(img: np.ndarray) -> np.ndarray:
 
 
 class MetaWorldEnv:
-    """One Meta-World MT1 task; ``reset(episode)`` sets one of the benchmark's goal/object positions."""
+    """One Meta-World MT1 task (an ``envs.Env``); ``reset(episode)`` sets one of the benchmark's goal/object
+    positions."""
 
     def __init__(self, task: str, seed: int = 0, resolution: int | None = None, fast_render: bool = False):
         """``fast_render``: no MSAA and no shadows (about 3x faster on software GL; pixels differ slightly)."""
@@ -151,6 +152,10 @@ class MetaWorldEnv:
         move = 10.0 * (target - hand)
         move /= max(1.0, float(np.abs(move).max()))  # saturated, but along the straight line to the target
         return np.array([*move, 0.0], dtype=np.float32)
+
+    def environment_state(self) -> np.ndarray:
+        """(0,): the 39-d state already holds the objects' and the goal's positions."""
+        return np.zeros(0, dtype=np.float32)
 
     def observation(self, render: bool = True) -> dict:
         obs = {"observation.state": np.asarray(self.raw_obs, dtype=np.float32), "task": instruction(self.task)}
