@@ -10,7 +10,7 @@ import torch
 
 from tests.train_tiny import make_policy
 from vla_adapter.cli import main as cli_main
-from vla_adapter.evaluate import EPISODES_FILE, evaluate, policy_observation, read_episodes, state_layout
+from vla_adapter.evaluate import EPISODES_FILE, EvalConfig, evaluate, policy_observation, read_episodes, state_layout
 from vla_adapter.results import summarize, wilson_interval, write_tables
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -30,7 +30,7 @@ def test_metaworld_eval_records_resumes_and_records_failures(tmp_path):
     ckpt = _save(tmp_path, "mw", action_dim=4, state_dim=39, image_keys=MW_IMAGE)
     out = tmp_path / "out"
     kw = dict(steps=[1, 2], out_dir=out, resolution=32, max_steps=10, progress=False)
-    evaluate(ckpt, "metaworld:reach-v3", None, 1, **kw)
+    evaluate(ckpt, "metaworld:reach-v3", EvalConfig(episodes_per_task=1, **kw))
     lines = (out / EPISODES_FILE).read_text().splitlines()
     assert len(lines) == 2
     rec = json.loads(lines[0])
@@ -40,16 +40,20 @@ def test_metaworld_eval_records_resumes_and_records_failures(tmp_path):
     assert {json.loads(line)["num_steps"] for line in lines} == {1, 2}
 
     # resume: a second episode per step count only; the same call again adds nothing; a torn line is dropped
-    evaluate(ckpt, "metaworld:reach-v3", None, 2, **kw)
+    evaluate(ckpt, "metaworld:reach-v3", EvalConfig(episodes_per_task=2, **kw))
     assert len(read_episodes(out)) == 4
     with open(out / EPISODES_FILE, "a") as f:
         f.write('{"suite": "metaw')  # an interrupted write
-    evaluate(ckpt, "metaworld:reach-v3", None, 2, **kw)
+    evaluate(ckpt, "metaworld:reach-v3", EvalConfig(episodes_per_task=2, **kw))
     assert len(read_episodes(out)) == 4 and (out / EPISODES_FILE).read_text().endswith("}\n")
 
     # a policy whose actions are NaN: every episode recorded as a failure with the error, the run goes on
     bad = _save(tmp_path, "nan", nan=True, action_dim=4, state_dim=39, image_keys=MW_IMAGE)
-    evaluate(bad, "metaworld:reach-v3", [0], 2, **{**kw, "steps": [1], "out_dir": tmp_path / "bad"})
+    evaluate(
+        bad,
+        "metaworld:reach-v3",
+        EvalConfig(tasks=[0], episodes_per_task=2, **{**kw, "steps": [1], "out_dir": tmp_path / "bad"}),
+    )
     recs = read_episodes(tmp_path / "bad")
     assert len(recs) == 2 and not any(r["success"] for r in recs)
     assert all("non-finite action at step 0" in r["error"] for r in recs)
@@ -70,8 +74,10 @@ def test_a_recorded_video_shows_every_step_and_changes_no_action(tmp_path, monke
     )
     ckpt = _save(tmp_path, "mw", action_dim=4, state_dim=39, image_keys=MW_IMAGE)
     kw = dict(steps=[2], resolution=32, max_steps=9, progress=False)
-    plain = evaluate(ckpt, "metaworld:reach-v3", None, 1, out_dir=tmp_path / "plain", **kw)
-    filmed = evaluate(ckpt, "metaworld:reach-v3", None, 1, out_dir=tmp_path / "filmed", video=True, **kw)
+    plain = evaluate(ckpt, "metaworld:reach-v3", EvalConfig(episodes_per_task=1, out_dir=tmp_path / "plain", **kw))
+    filmed = evaluate(
+        ckpt, "metaworld:reach-v3", EvalConfig(episodes_per_task=1, out_dir=tmp_path / "filmed", video=True, **kw)
+    )
     assert "video" not in plain[0] and filmed[0]["video"].endswith("videos/reach-v3_s2_e0_failure_9steps.mp4")
     frames, times = decode_video(filmed[0]["video"])
     assert frames.shape == (9, 32, 32, 3) and np.allclose(np.diff(times), 1 / 80)  # Meta-World's 80 Hz
@@ -173,8 +179,9 @@ def test_libero_protocol_settling_max_steps_and_success(tmp_path):
 
     # 8 + 20: trained with the privileged object state appended, so the evaluator appends it too
     ckpt = _save(tmp_path, "lib", action_dim=7, state_dim=28)
-    recs = evaluate(ckpt, "libero_object", [0], 1, steps=[1], out_dir=tmp_path / "o", resolution=32, max_steps=6,
-                    video=True, progress=False)  # fmt: skip
+    cfg = EvalConfig(tasks=[0], steps=[1], out_dir=tmp_path / "o", resolution=32, max_steps=6, video=True,
+                     progress=False)  # fmt: skip
+    recs = evaluate(ckpt, "libero_object", cfg)
     (rec,) = recs
     assert rec["error"] is None and rec["success"] is False  # the benchmark's check, on a random policy
     assert rec["env_steps"] == 6 and rec["sim_steps"] == NUM_SETTLE_STEPS + 6  # settling, then max steps
@@ -217,11 +224,13 @@ def test_an_out_folder_holds_one_checkpoint_and_its_settings(tmp_path, monkeypat
     a = _save(tmp_path, "a", **mw)
     out = tmp_path / "out"
     kw = dict(out_dir=out, resolution=32, max_steps=4, progress=False)
-    evaluate(a, "metaworld:reach-v3", [0, 0], 1, steps=[1, 1], **kw)  # repeated task and step count: run once
+    evaluate(
+        a, "metaworld:reach-v3", EvalConfig(tasks=[0, 0], episodes_per_task=1, steps=[1, 1], **kw)
+    )  # repeated task and step count: run once
     assert len(read_episodes(out)) == 1 and json.loads((out / SETTINGS_FILE).read_text())["head"] == "pi"
     copy = shutil.copytree(a, tmp_path / "elsewhere" / "renamed")  # the same checkpoint, another path and folder
     monkeypatch.chdir(tmp_path / "elsewhere")
-    evaluate(copy, "metaworld:reach-v3", None, 1, steps=[1], **kw)
+    evaluate(copy, "metaworld:reach-v3", EvalConfig(episodes_per_task=1, steps=[1], **kw))
     assert len((out / EPISODES_FILE).read_text().splitlines()) == 1 and summarize(out)[0]["episodes"] == 1
 
     b = _save(tmp_path, "b", seed=1, **mw)  # other weights
@@ -229,23 +238,25 @@ def test_an_out_folder_holds_one_checkpoint_and_its_settings(tmp_path, monkeypat
     for ckpt, extra, what in [(b, {}, "checkpoint_sha256"), (a, {"max_steps": 5}, "max_steps 4 here, 5 now"),
                               (a, {"resolution": 64}, "resolution 32 here, 64 now")]:  # fmt: skip
         with pytest.raises(ValueError, match=f"holds episodes of other settings .*{what}"):
-            evaluate(ckpt, "metaworld:reach-v3", None, 1, steps=[1], **{**kw, **extra})
+            evaluate(ckpt, "metaworld:reach-v3", EvalConfig(episodes_per_task=1, steps=[1], **{**kw, **extra}))
     assert (out / EPISODES_FILE).read_bytes() == before  # nothing written by a refusal
 
     with OutputLock(out, job="evaluation", option="--out"):  # a live process holds it (this one)
         with pytest.raises(ValueError, match="in use by another evaluation .* use another --out"):
-            evaluate(a, "metaworld:reach-v3", None, 2, steps=[1], **kw)
+            evaluate(a, "metaworld:reach-v3", EvalConfig(episodes_per_task=2, steps=[1], **kw))
     assert (out / EPISODES_FILE).read_bytes() == before
 
     old = tmp_path / "old"  # a folder an older version wrote: episodes, no settings
     old.mkdir()
     (old / EPISODES_FILE).write_bytes(before)
     with pytest.raises(ValueError, match="without eval_settings.json"):
-        evaluate(a, "metaworld:reach-v3", None, 1, steps=[1], **{**kw, "out_dir": old})
+        evaluate(a, "metaworld:reach-v3", EvalConfig(episodes_per_task=1, steps=[1], **{**kw, "out_dir": old}))
 
     nan = _save(tmp_path, "nan", nan=True, **mw)  # errors every episode: a rerun retries them, counted once
     for _ in range(2):
-        evaluate(nan, "metaworld:reach-v3", None, 2, steps=[1], **{**kw, "out_dir": tmp_path / "err"})
+        evaluate(
+            nan, "metaworld:reach-v3", EvalConfig(episodes_per_task=2, steps=[1], **{**kw, "out_dir": tmp_path / "err"})
+        )
     assert len((tmp_path / "err" / EPISODES_FILE).read_text().splitlines()) == 4
     assert [r["episodes"] for r in summarize(tmp_path / "err")] == [2]
 
@@ -303,17 +314,26 @@ def test_eval_defaults_to_what_the_checkpoint_trained_on_and_warns(tmp_path, cap
     policy.training_data = {"resolution": 32, "fast_render": True, "train_starts": {"reach-v3": [0, 1]}}
     ckpt = policy.save_pretrained(tmp_path / "mw")
     assert VLAPolicy.from_pretrained(ckpt).training_data == policy.training_data
-    recs = evaluate(ckpt, "metaworld:reach-v3", None, 2, steps=[1], out_dir=tmp_path / "a", max_steps=2, progress=False)
+    recs = evaluate(
+        ckpt,
+        "metaworld:reach-v3",
+        EvalConfig(episodes_per_task=2, steps=[1], out_dir=tmp_path / "a", max_steps=2, progress=False),
+    )
     assert {r["resolution"] for r in recs} == {32}
     err = capsys.readouterr().err
     assert "episodes [0, 1] of task reach-v3 start where the training data did: not held out" in err
-    evaluate(ckpt, "metaworld:reach-v3", None, 1, steps=[1], out_dir=tmp_path / "b", max_steps=2, progress=False,
-             first_episode=2, resolution=48, fast_render=False)  # fmt: skip
+    cfg = EvalConfig(steps=[1], out_dir=tmp_path / "b", max_steps=2, progress=False, first_episode=2, resolution=48,
+                     fast_render=False)  # fmt: skip
+    evaluate(ckpt, "metaworld:reach-v3", cfg)
     err = capsys.readouterr().err
     assert "trained on data with resolution=32; evaluating with 48" in err and "fast_render=True" in err
     assert "not held out" not in err
     # demonstrations from another seed's benchmark positions share none with the evaluator's: no warning
     policy.training_data = {**policy.training_data, "generator_seed": 1}
     ckpt = policy.save_pretrained(tmp_path / "mw_g1")
-    evaluate(ckpt, "metaworld:reach-v3", None, 1, steps=[1], out_dir=tmp_path / "c", max_steps=2, progress=False)
+    evaluate(
+        ckpt,
+        "metaworld:reach-v3",
+        EvalConfig(episodes_per_task=1, steps=[1], out_dir=tmp_path / "c", max_steps=2, progress=False),
+    )
     assert "not held out" not in capsys.readouterr().err

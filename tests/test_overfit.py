@@ -11,7 +11,7 @@ import csv
 
 import pytest
 
-from vla_adapter.evaluate import evaluate
+from vla_adapter.evaluate import EvalConfig, evaluate
 from vla_adapter.recipes import apply_override, preset, run
 
 
@@ -28,6 +28,6 @@ def test_one_demonstration_overfit_succeeds_from_its_init_state(tmp_path):
     first, final = losses[0], sum(losses[-5:]) / 5  # logged every 10 steps
     print(f"loss {first:.3f} -> {final:.3f}")
     assert final < 0.1 * first
-    recs = evaluate(last / "policy", "libero_object", [0], 1, steps=[1], out_dir=tmp_path / "eval", resolution=32,
-                    progress=False, first_episode=0)  # fmt: skip
+    cfg = EvalConfig(tasks=[0], steps=[1], out_dir=tmp_path / "eval", resolution=32, progress=False, first_episode=0)
+    recs = evaluate(last / "policy", "libero_object", cfg)
     assert recs[0]["error"] is None and recs[0]["success"], recs[0]

@@ -118,3 +118,52 @@ def test_an_uncached_hub_backbone_is_one_line(tmp_path, capsys):
     assert cli_main(argv) == 2
     err = capsys.readouterr().err
     assert "cannot reach hub id 'no-such-org/no-such-vlm' offline" in err and len(err.strip().splitlines()) == 1
+
+
+def _configs():
+    """Every config class with the arguments it needs (the heads' sizes)."""
+    from vla_adapter.config import PolicyConfig
+    from vla_adapter.heads import HEADS
+    from vla_adapter.heads.groot import GrootHeadConfig
+    from vla_adapter.heads.pi import PiHeadConfig
+    from vla_adapter.recipes import DataConfig
+
+    sizes = {"action_dim": 4, "horizon": 4, "feature_dim": 32}
+    heads = [(cls.config_class, sizes) for cls in HEADS.values()] + [(GrootHeadConfig, sizes), (PiHeadConfig, sizes)]
+    return [(PolicyConfig, {}), (TrainConfig, {}), (DataConfig, {}), *heads]
+
+
+def test_every_field_rule_and_choice_of_every_config_is_enforced_with_the_fields_name():
+    """fields.validate runs for every config (a subclass that redefines a default keeps its base's rule; one
+    that forgot super().__post_init__() would fail here): each Literal field refuses a value outside its
+    choices, each checked field a value its rule excludes, in one line naming the class and the field."""
+    import dataclasses
+
+    from vla_adapter.fields import _rule, choices
+
+    tried = 0
+    for cls, needed in _configs():
+        for f in dataclasses.fields(cls):
+            rule = _rule(cls, f.name)
+            bad = next((v for v in (-1, 2, 0) if rule is not None and not rule["ok"](v)), None)
+            if choices(cls, f.name):
+                bad = "not-a-choice"
+            if bad is None:
+                continue
+            with pytest.raises(ValueError, match=rf"^{cls.__name__}\.{f.name} must be "):
+                cls(**{**needed, f.name: bad})
+            tried += 1
+    assert tried > 60  # ~8 config classes' rules, not a loop that checked nothing
+
+
+def test_the_choices_name_what_exists():
+    """The Literal choices and the things they name are one list: networks, feature-cache dtypes."""
+    from typing import get_args
+
+    from vla_adapter.data import feature_cache
+    from vla_adapter.fields import choices
+    from vla_adapter.heads.flow import Network
+    from vla_adapter.heads.flow_inn import VELOCITY_NETS
+
+    assert set(get_args(Network)) == set(VELOCITY_NETS)
+    assert set(choices(TrainConfig, "feature_cache_dtype")) == set(feature_cache.DTYPES)

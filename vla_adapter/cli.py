@@ -81,17 +81,22 @@ def _eval(args) -> int:
     run = args.policy_server is None and Path(args.checkpoint).is_dir()
     if run and not (Path(args.checkpoint) / "config.json").is_file() and run_checkpoints(args.checkpoint):
         return _eval_run(args, tasks, steps)
-    evaluate(
-        args.checkpoint, args.suite, tasks, args.episodes_per_task, steps=steps or [], out_dir=args.out,
-        seed=args.seed, video=args.video, fast_render=_render(args), resolution=args.resolution,
-        max_steps=args.max_steps, device=args.device, first_episode=args.first_episode,
-        trust_remote_code=args.trust_remote_code, policy_server=args.policy_server,
-    )  # fmt: skip
+    evaluate(args.checkpoint, args.suite, _eval_config(args, tasks, steps, args.out), policy_server=args.policy_server)
     rows = summarize(args.out)
     md, csv_path = write_tables(rows, args.out)
     print(md.read_text(), end="")
     print(f"wrote {Path(args.out) / 'episodes.jsonl'}, {md}, {csv_path}")
     return 0
+
+
+def _eval_config(args, tasks, steps, out):
+    from vla_adapter.evaluate import EvalConfig
+
+    return EvalConfig(
+        tasks=tasks, episodes_per_task=args.episodes_per_task, steps=steps or [], out_dir=out, seed=args.seed,
+        first_episode=args.first_episode, max_steps=args.max_steps, resolution=args.resolution,
+        fast_render=_render(args), video=args.video, device=args.device, trust_remote_code=args.trust_remote_code,
+    )  # fmt: skip
 
 
 def _eval_run(args, tasks, steps) -> int:
@@ -106,11 +111,7 @@ def _eval_run(args, tasks, steps) -> int:
     for train_step, policy_dir in run_checkpoints(args.checkpoint):
         out = Path(args.out) / f"step-{train_step:06d}"
         print(f"checkpoint step {train_step}: {policy_dir}")
-        evaluate(
-            policy_dir, args.suite, tasks, args.episodes_per_task, steps=steps or [], out_dir=out, seed=args.seed,
-            video=args.video, fast_render=_render(args), resolution=args.resolution, max_steps=args.max_steps,
-            device=args.device, first_episode=args.first_episode, trust_remote_code=args.trust_remote_code,
-        )  # fmt: skip
+        evaluate(policy_dir, args.suite, _eval_config(args, tasks, steps, out))
         rows += [{**r, "train_step": train_step} for r in summarize(out)]
     md, csv_path, png = write_curve(rows, args.out)
     print(md.read_text(), end="")

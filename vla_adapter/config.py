@@ -5,42 +5,47 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass, field
+from typing import Literal
 
 from vla_adapter.data.normalize import NORM_MODES
-
-FINETUNE_MODES = ("full", "frozen", "lora")
-DTYPES = ("auto", "float32", "bfloat16", "float16")
+from vla_adapter.fields import checked, non_negative, positive, validate
 
 
 @dataclass
 class PolicyConfig:
     head: str = "flow_inn"  # registered head name: 'pi' | 'groot' | 'flow_inn'
     head_options: dict = field(default_factory=dict)  # the head's own config fields (see vla_adapter.heads)
-    action_dim: int = 7  # A: LIBERO's 6 end-effector deltas + gripper
-    state_dim: int = 8  # S: LIBERO's eef position (3), axis-angle (3), gripper joints (2); 0 = no state
-    horizon: int = 8  # H: actions predicted per chunk
-    n_action_steps: int = 8  # actions executed from each chunk before predicting again (<= horizon)
+    action_dim: int = checked(7, "> 0", positive)  # A: LIBERO's 6 end-effector deltas + gripper
+    # S: LIBERO's eef position (3), axis-angle (3), gripper joints (2); 0 = no state
+    state_dim: int = checked(8, ">= 0", non_negative)
+    horizon: int = checked(8, "> 0", positive)  # H: actions predicted per chunk
+    # actions executed from each chunk before predicting again (<= horizon)
+    n_action_steps: int = checked(8, "> 0", positive)
     backbone: str = "tiny-qwen3-vl"  # a tiny random-init name (see backbones.TINY_BUILDERS) or a hub id / local folder
     backbone_options: dict = field(
         default_factory=dict
     )  # tiny builder overrides (e.g. num_hidden_layers) or from_pretrained kwargs (e.g. trust_remote_code)
-    layers: list[int] = field(default_factory=lambda: [-3, -2, -1])  # tapped backbone layers, negative from the end
-    image_keys: list[str] = field(
-        default_factory=lambda: ["observation.images.image", "observation.images.wrist_image"]
+    # tapped backbone layers, negative from the end
+    layers: list[int] = checked(rule="a non-empty list", factory=lambda: [-3, -2, -1])
+    image_keys: list[str] = checked(
+        rule="a non-empty list", factory=lambda: ["observation.images.image", "observation.images.wrist_image"]
     )  # cameras, in the order the backbone sees them
-    image_size: int = 128  # each camera is resized to image_size² pixels by the processor
+    image_size: int = checked(128, "> 0", positive)  # each camera is resized to image_size² pixels by the processor
     state_key: str = "observation.state"  # batch / observation key of the robot state
     action_key: str = "action"  # batch key of the action chunk (B, H, A)
     task_key: str = "task"  # batch / observation key of the instructions (list of B strings)
-    finetune: str = "full"  # 'full' (train backbone and head) | 'frozen' (backbone without grad) | 'lora'
+    # 'full' (train backbone and head) | 'frozen' (backbone without grad) | 'lora'
+    finetune: Literal["full", "frozen", "lora"] = "full"
     lora_targets: list[str] = field(default_factory=list)  # LoRA module-name suffixes; [] = the family's defaults
-    lora_rank: int = 8  # LoRA rank r
-    lora_alpha: float = 16.0  # LoRA scale numerator (update scaled by alpha / r)
+    lora_rank: int = checked(8, "> 0", positive)  # LoRA rank r
+    lora_alpha: float = checked(16.0, "> 0", positive)  # LoRA scale numerator (update scaled by alpha / r)
     lora_vision: bool = False  # also adapt the vision tower's matching modules
-    head_lr: float = 1e-4  # learning rate of the head's parameter group (get_optim_params)
-    backbone_lr: float = 1e-5  # learning rate of the backbone's trainable parameters (full weights or adapters)
+    head_lr: float = checked(1e-4, "> 0", positive)  # learning rate of the head's parameter group (get_optim_params)
+    # learning rate of the backbone's trainable parameters (full weights or adapters)
+    backbone_lr: float = checked(1e-5, "> 0", positive)
     gradient_checkpointing: bool = False  # recompute backbone activations in backward (train mode, lora / full)
-    dtype: str = "auto"  # backbone weights: 'auto' = bf16 on a CUDA GPU that has it unless fully fine-tuned; fp32
+    # backbone weights: 'auto' = bf16 on a CUDA GPU that has it unless fully fine-tuned; fp32
+    dtype: Literal["auto", "float32", "bfloat16", "float16"] = "auto"
     attn_implementation: str | None = None  # e.g. 'sdpa' | 'eager' | 'flash_attention_2'; None = transformers' default
     normalization: dict = field(
         default_factory=lambda: {"observation.state": "mean_std", "action": "mean_std"}
@@ -52,29 +57,14 @@ class PolicyConfig:
     seed: int = 0  # seed of the random-init weights
 
     def __post_init__(self):
-        for name in ("action_dim", "horizon", "n_action_steps", "image_size"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"PolicyConfig.{name} must be > 0, got {getattr(self, name)}")
-        if self.state_dim < 0:
-            raise ValueError(f"PolicyConfig.state_dim must be >= 0, got {self.state_dim}")
+        validate(self)  # the field rules above; the cross-field ones follow
         if self.n_action_steps > self.horizon:
             raise ValueError(f"PolicyConfig.n_action_steps ({self.n_action_steps}) must be <= horizon ({self.horizon})")
-        if self.finetune not in FINETUNE_MODES:
-            raise ValueError(f"PolicyConfig.finetune must be one of {FINETUNE_MODES}, got {self.finetune!r}")
-        if self.dtype not in DTYPES:
-            raise ValueError(f"PolicyConfig.dtype must be one of {DTYPES}, got {self.dtype!r}")
-        for name in ("lora_rank", "lora_alpha", "head_lr", "backbone_lr"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"PolicyConfig.{name} must be > 0, got {getattr(self, name)}")
         if self.gradient_checkpointing and self.finetune == "frozen":
             raise ValueError("PolicyConfig.gradient_checkpointing needs finetune 'lora' or 'full', got 'frozen'")
         self.lora_targets = list(self.lora_targets)
         if self.finetune != "lora" and (self.lora_targets or self.lora_vision):
             raise ValueError(f"PolicyConfig.lora_targets / lora_vision need finetune='lora', got {self.finetune!r}")
-        if not self.image_keys:
-            raise ValueError("PolicyConfig.image_keys must name at least one camera")
-        if not self.layers:
-            raise ValueError("PolicyConfig.layers must name at least one backbone layer")
         self.layers = [int(i) for i in self.layers]
         self.image_keys = list(self.image_keys)
         self.action_values = {str(d): sorted(float(v) for v in vals) for d, vals in self.action_values.items()}

@@ -1,7 +1,7 @@
 """Closed-loop evaluation of a checkpoint in LIBERO or Meta-World, at several inference step counts.
 
-    evaluate("outputs/libero_flow_inn/checkpoints/step-003000/policy", "libero_object", tasks=[0, 1],
-             episodes_per_task=10, steps=[1, 2, 4, 10], out_dir="eval/flow_inn")
+    cfg = EvalConfig(tasks=[0, 1], episodes_per_task=10, steps=[1, 2, 4, 10], out_dir="eval/flow_inn")
+    evaluate("outputs/libero_flow_inn/checkpoints/step-003000/policy", "libero_object", cfg)
     rows = summarize("eval/flow_inn"); write_tables(rows, "eval/flow_inn")   # vla_adapter.results
 
 Protocol (the constants live in ``envs/libero.py`` and ``envs/metaworld.py``):
@@ -37,12 +37,14 @@ import json
 import os
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from vla_adapter import files
 from vla_adapter.envs import episode_seed, parse_suite, rollout
+from vla_adapter.fields import checked, non_negative, positive, validate
 
 EPISODES_FILE = "episodes.jsonl"
 SETTINGS_FILE = "eval_settings.json"  # what every episode of an output folder shares: checkpoint digest, settings
@@ -246,36 +248,42 @@ def run_episode(policy, env, episode: int, num_steps: int, max_steps: int, appen
 
 
 # ---------------------------------------------------------------- the evaluator
-def evaluate(
-    checkpoint_dir: str | Path,
-    suite: str,
-    tasks: list[int] | None,
-    episodes_per_task: int,
-    steps: list[int] = (1, 2, 4, 10),
-    out_dir: str | Path = "eval/out",
-    seed: int = 0,
-    video: bool = False,
-    fast_render: bool | None = None,
-    progress: bool = True,
-    resolution: int | None = None,
-    max_steps: int | None = None,
-    device: str = "cpu",
-    first_episode: int = 0,
-    trust_remote_code: bool = False,
-    policy_server: str | None = None,
-) -> list[dict]:
-    """Runs every (task, num_steps, episode) not yet in ``out_dir/episodes.jsonl``; returns all its records.
+@dataclass
+class EvalConfig:
+    """What an evaluation runs, besides the policy and the suite (``vla-adapter eval``'s flags)."""
 
-    ``tasks``: task ids (LIBERO ids, or indices into the Meta-World list; None = all). ``resolution``: the
-    dataset's camera resolution and ``fast_render`` its render mode: None = what the checkpoint records of its
-    training data (64 and fast where it records nothing); a value that differs gets a warning, as do episodes
-    that start where the training data did. ``max_steps``: overrides the suite's limit. ``video``:
-    also writes ``out_dir/videos/<task>_s<N>_e<i>_<success|failure>_<steps>steps.mp4`` (H.264 at the env's
-    control rate) of the policy's cameras side by side, every step rendered (the policy still reads only the
-    chunk boundaries' observations, so its actions are the same). ``first_episode``: episodes
-    ``first_episode ..`` (LIBERO init states / Meta-World positions), e.g. past the ones a generated training
-    set used, to evaluate on held-out starts.
-    ``trust_remote_code``: see ``VLAPolicy.from_pretrained`` (never taken from the checkpoint's files).
+    tasks: list[int] | None = None  # LIBERO task ids, or indices into the Meta-World list; None = all
+    episodes_per_task: int = checked(1, ">= 1", positive)  # per task and step count
+    # inference step counts (a repeated one runs once)
+    steps: list[int] = checked(rule="positive integers", ok=lambda v: bool(v) and min(v) >= 1,
+                               factory=lambda: [1, 2, 4, 10])  # fmt: skip
+    out_dir: str = "eval/out"  # episodes.jsonl (appended; a rerun skips the episodes already there)
+    seed: int = 0  # the heads' noise per episode (episode_seed); Meta-World's benchmark positions
+    # episodes first_episode.. (LIBERO init states / Meta-World positions): past the training set's = held out
+    first_episode: int = checked(0, ">= 0", non_negative)
+    max_steps: int | None = checked(None, ">= 1", lambda v: v is None or v >= 1)  # None = the suite's limit
+    # the dataset's camera resolution and render mode; None = what the checkpoint records of its training data
+    # (64 and fast where it records nothing); a value that differs gets a warning
+    resolution: int | None = checked(None, ">= 0 (0 = no camera, Meta-World)", lambda v: v is None or v >= 0)
+    fast_render: bool | None = None
+    # also out_dir/videos/<task>_s<N>_e<i>_<success|failure>_<steps>steps.mp4 (H.264 at the env's control rate)
+    # of the policy's cameras side by side, every step rendered (the policy still reads only the chunk
+    # boundaries' observations, so its actions are the same)
+    video: bool = False
+    device: str = "cpu"  # the policy's (a served policy's is the server's)
+    trust_remote_code: bool = False  # see VLAPolicy.from_pretrained (never taken from the checkpoint's files)
+    progress: bool = True  # a progress bar
+
+    def __post_init__(self):
+        self.steps = list(dict.fromkeys(int(s) for s in self.steps))
+        validate(self)
+
+
+def evaluate(
+    checkpoint_dir: str | Path | None, suite: str, cfg: EvalConfig | None = None, *, policy_server: str | None = None
+) -> list[dict]:
+    """Runs every (task, num_steps, episode) of ``cfg`` not yet in ``cfg.out_dir/episodes.jsonl``; returns all
+    its records. Episodes that start where the training data did get a warning.
     ``policy_server``: instead of ``checkpoint_dir``, a policy served by ``vla-adapter serve`` (``ws://host:port``),
     run through the same loop (its checkpoint digest comes from the server; ``device`` is the server's).
     """
@@ -284,20 +292,12 @@ def evaluate(
     from vla_adapter.policy import VLAPolicy
     from vla_adapter.train import OutputLock
 
-    if episodes_per_task < 1:
-        raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}")
-    steps = list(dict.fromkeys(int(s) for s in steps))  # a repeated step count is run once
-    if not steps or min(steps) < 1:
-        raise ValueError(f"steps must be positive integers, got {steps}")
-    if first_episode < 0:
-        raise ValueError(f"first_episode must be >= 0, got {first_episode}")
-    if max_steps is not None and max_steps < 1:
-        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
-    if resolution is not None and resolution < 0:
-        raise ValueError(f"resolution must be >= 0 (0 = no camera, Meta-World), got {resolution}")
+    cfg = cfg or EvalConfig()
+    tasks, episodes_per_task, steps, seed, video = cfg.tasks, cfg.episodes_per_task, cfg.steps, cfg.seed, cfg.video
+    max_steps, first_episode, out_dir = cfg.max_steps, cfg.first_episode, cfg.out_dir
     from vla_adapter.bench import check_device
 
-    check_device(device)
+    check_device(cfg.device)
     if (checkpoint_dir is None) == (policy_server is None):
         raise ValueError("give one of a checkpoint and a policy server")
     if policy_server is None:
@@ -309,36 +309,36 @@ def evaluate(
     files.check_writable_folder(out_dir, "--out")  # before the policy loads
     if policy_server is None:
         ckpt = Path(checkpoint_dir)
-        policy = VLAPolicy.from_pretrained(ckpt, device=device, trust_remote_code=trust_remote_code).eval()
+        policy = VLAPolicy.from_pretrained(ckpt, device=cfg.device, trust_remote_code=cfg.trust_remote_code).eval()
         digest, source = checkpoint_digest(ckpt), portable_path(ckpt)
     else:
         from vla_adapter.serve import RemotePolicy
 
         policy = RemotePolicy(policy_server)
         digest, source = policy.metadata.get("checkpoint_sha256", "unknown"), policy_server
-    cfg = policy.config
-    resolution, fast_render = _as_trained(policy.training_data, kind, task_list, resolution, fast_render,
+    policy_cfg = policy.config
+    resolution, fast_render = _as_trained(policy.training_data, kind, task_list, cfg.resolution, cfg.fast_render,
                                           range(first_episode, first_episode + episodes_per_task), seed)  # fmt: skip
-    append = state_layout(kind, cfg.state_dim)
+    append = state_layout(kind, policy_cfg.state_dim)
     from vla_adapter.envs import libero, metaworld
 
     env_action_dim = libero.ACTION_DIM if kind == "libero" else metaworld.ACTION_DIM
-    if cfg.action_dim != env_action_dim:
-        raise ValueError(f"checkpoint action_dim {cfg.action_dim} differs from {suite}'s {env_action_dim}")
+    if policy_cfg.action_dim != env_action_dim:
+        raise ValueError(f"checkpoint action_dim {policy_cfg.action_dim} differs from {suite}'s {env_action_dim}")
     camera_keys = list(libero.CAMERAS) if kind == "libero" else ([metaworld.CAMERA_KEY] if resolution else [])
-    missing = [k for k in cfg.image_keys if k not in camera_keys]
+    missing = [k for k in policy_cfg.image_keys if k not in camera_keys]
     if missing:
         raise ValueError(f"checkpoint reads cameras {missing} that {suite} at resolution {resolution} does not have")
 
     out = Path(out_dir)
-    settings = {"checkpoint_sha256": digest, "head": cfg.head, "seed": seed, "resolution": resolution,
-                "fast_render": fast_render, "max_steps": max_steps, "device": str(device)}  # fmt: skip
+    settings = {"checkpoint_sha256": digest, "head": policy_cfg.head, "seed": seed, "resolution": resolution,
+                "fast_render": fast_render, "max_steps": max_steps, "device": str(cfg.device)}  # fmt: skip
     check_settings(out, settings)
     with OutputLock(out, job="evaluation", option="--out"):  # one evaluation per folder at a time
         path = out / EPISODES_FILE
         records = read_episodes(out)
         done = {_key(r) for r in records if r.get("error") is None}  # errored episodes are run again
-        base = {"checkpoint": source, "checkpoint_sha256": digest, "suite": suite, "head": cfg.head,
+        base = {"checkpoint": source, "checkpoint_sha256": digest, "suite": suite, "head": policy_cfg.head,
                 "seed": seed}  # fmt: skip
         todo = [
             (task, n, i)
@@ -349,7 +349,7 @@ def evaluate(
         ]
         from tqdm import tqdm
 
-        bar = tqdm(total=len(todo), desc=f"eval {cfg.head} {suite}", unit="ep", disable=not progress)
+        bar = tqdm(total=len(todo), desc=f"eval {policy_cfg.head} {suite}", unit="ep", disable=not cfg.progress)
         env, env_task = None, None
         try:
             for task, n, i in todo:  # task-major, so one env serves all of a task's episodes
@@ -361,7 +361,7 @@ def evaluate(
                         if env is not None:
                             env.close()
                         env, env_task = None, None
-                        env = _make_env(kind, suite, task, resolution, seed, fast_render, cfg.image_keys)
+                        env = _make_env(kind, suite, task, resolution, seed, fast_render, policy_cfg.image_keys)
                         env_task = task
                     limit = max_steps or env.max_steps
                     rec["max_steps"] = limit

@@ -218,15 +218,16 @@ def eval_job(spec: SuiteSpec, head: str, checkpoint: str, steps: tuple, seed: in
     import torch
 
     torch.set_num_threads(1)
-    from vla_adapter.evaluate import evaluate
+    from vla_adapter.evaluate import EvalConfig, evaluate
 
     data = recipe_config(spec, head, Path("."), seed).data
     t0 = time.perf_counter()
-    recs = evaluate(
-        checkpoint, spec.eval_suite, spec.tasks, spec.episodes_per_task, steps=list(steps), out_dir=out, seed=seed,
-        fast_render=data.fast_render, progress=True, resolution=data.resolution, first_episode=spec.first_episode,
-        max_steps=spec.max_steps,
+    cfg = EvalConfig(
+        tasks=spec.tasks, episodes_per_task=spec.episodes_per_task, steps=list(steps), out_dir=out, seed=seed,
+        first_episode=spec.first_episode, max_steps=spec.max_steps, resolution=data.resolution,
+        fast_render=data.fast_render,
     )  # fmt: skip
+    recs = evaluate(checkpoint, spec.eval_suite, cfg)
     return {"episodes": len(recs), "eval_s": round(time.perf_counter() - t0, 1)}
 
 

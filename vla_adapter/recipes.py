@@ -26,6 +26,7 @@ from pathlib import Path
 
 from vla_adapter import files
 from vla_adapter.config import PolicyConfig, coerce
+from vla_adapter.fields import checked, choices, field_rule, non_negative, positive, validate
 from vla_adapter.train import NonFiniteLoss, TrainConfig, TrainingError
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
@@ -39,12 +40,14 @@ class DataConfig:
     dataset: str = ""  # a LeRobot dataset folder or hub id; "" = the embedded default (generated on first use)
     suite: str = "libero_object"  # embedded default: what to generate ('libero_object' | 'metaworld:<task>,...')
     tasks: list[int] | None = None  # embedded default: task ids (None = every task of the suite)
-    episodes_per_task: int = 2  # embedded default: successful scripted episodes per task
-    resolution: int = 64  # embedded default: camera images are resolution² (Meta-World: 0 = no camera)
+    episodes_per_task: int = checked(2, ">= 1", positive)  # embedded default: successful scripted episodes per task
+    # embedded default: camera images are resolution² (Meta-World: 0 = no camera)
+    resolution: int = checked(64, ">= 0", non_negative)
     fast_render: bool = True  # embedded default: render without MSAA/shadows/reflections (~2x faster, pixels differ
     # slightly; the evaluator must render the same way)
-    noise: float = 0.0  # embedded default: std of noise on the executed actions (LIBERO: on the motion only); the
-    # expert's own action is recorded, DART-style, so the data show how to recover from drift
+    # embedded default: std of noise on the executed actions (LIBERO: on the motion only); the expert's own
+    # action is recorded, DART-style, so the data show how to recover from drift
+    noise: float = checked(0.0, ">= 0", non_negative)
     multimodal: bool = False  # embedded default: two-strategy experts pick one per episode (generate --multimodal)
     cache_dir: str = ".cache/datasets"  # embedded default: where generated data live (relative = the project's)
     # append the privileged object state to observation.state (see README): True, False, or None = where the
@@ -52,13 +55,7 @@ class DataConfig:
     append_object_state: bool | None = False
 
     def __post_init__(self):
-        if self.noise < 0:
-            raise ValueError(f"DataConfig.noise must be >= 0, got {self.noise}")
-        if self.episodes_per_task < 1 or self.resolution < 0:
-            raise ValueError(
-                f"DataConfig: episodes_per_task must be >= 1 and resolution >= 0, got "
-                f"{self.episodes_per_task}, {self.resolution}"
-            )
+        validate(self)
 
     def embedded_path(self, cameras: list[str] | None = None, seed: int = 0) -> Path:
         """The generated demonstrations' folder: every setting that changes them is in its name (``seed``: the
@@ -235,11 +232,14 @@ RESOLVED_CONFIG = "recipe_config.json"  # at the run root: every field of the th
 def fields_help(head: str) -> str:
     """Every config field with its default-preset value: the recipes' --help epilog."""
     cfg = preset("default", head)
-    lines = ["config fields (key=value overrides, or a --config file), with the default preset's values:"]
+    lines = ["config fields (key=value overrides, or a --config file), with the default preset's values and the"
+             " choices or rule of each field that has one:"]  # fmt: skip
     for part in dataclasses.fields(cfg):
         obj = getattr(cfg, part.name)
         for f in dataclasses.fields(obj):
-            lines.append(f"  {part.name}.{f.name} = {json.dumps(getattr(obj, f.name))}")
+            allowed, rule = choices(type(obj), f.name), field_rule(type(obj), f.name)
+            note = f"  ({' | '.join(map(str, allowed))})" if allowed else f"  ({rule})" if rule else ""
+            lines.append(f"  {part.name}.{f.name} = {json.dumps(getattr(obj, f.name))}{note}")
     return "\n".join(lines)
 
 

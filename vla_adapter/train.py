@@ -19,6 +19,7 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import torch
 from tqdm.auto import tqdm
@@ -26,58 +27,41 @@ from tqdm.auto import tqdm
 from vla_adapter import checkpoint as ckpt
 from vla_adapter import files
 from vla_adapter.data import feature_cache
+from vla_adapter.fields import checked, non_negative, positive, validate
 from vla_adapter.policy import VLAPolicy
-
-MIXED_PRECISION = ("auto", "no", "bf16")  # no fp16: its loss scaler would need saving for exact resumes
-TRACKERS = ("tensorboard", "wandb", "none")
-FEATURE_CACHE_DTYPES = tuple(feature_cache.DTYPES)  # storage of cached features
 
 
 @dataclass
 class TrainConfig:
     output_dir: str = "outputs/run"  # checkpoints/ and logs/ go here
-    max_steps: int = 300  # optimizer steps
-    batch_size: int = 8  # samples per process per micro-step
-    grad_accum: int = 1  # micro-steps per optimizer step (global batch = batch_size * grad_accum * processes)
-    weight_decay: float = 0.01  # AdamW weight decay (learning rates come from the policy's parameter groups)
+    max_steps: int = checked(300, "> 0", positive)  # optimizer steps
+    batch_size: int = checked(8, "> 0", positive)  # samples per process per micro-step
+    # micro-steps per optimizer step (global batch = batch_size * grad_accum * processes)
+    grad_accum: int = checked(1, "> 0", positive)
+    # AdamW weight decay (learning rates come from the policy's parameter groups)
+    weight_decay: float = checked(0.01, ">= 0", non_negative)
     betas: tuple[float, float] = (0.9, 0.95)  # AdamW betas
-    warmup_steps: int = 20  # linear warmup, then cosine decay to min_lr_ratio * lr
-    min_lr_ratio: float = 0.1
-    grad_clip: float = 1.0  # max global gradient norm (0 = no clipping)
-    ema_decay: float = 0.0  # EMA of the trainable weights (0 = off); when on, checkpoints' policy/ holds EMA
-    save_every: int = 100  # checkpoint every N optimizer steps (and at the end)
-    keep_last: int = 2  # checkpoints kept
-    log_every: int = 10  # tracker logging period in steps
+    warmup_steps: int = checked(20, ">= 0", non_negative)  # linear warmup, then cosine decay to min_lr_ratio * lr
+    min_lr_ratio: float = checked(0.1, "in [0, 1]", lambda v: 0 <= v <= 1)
+    grad_clip: float = checked(1.0, ">= 0", non_negative)  # max global gradient norm (0 = no clipping)
+    # EMA of the trainable weights (0 = off); when on, checkpoints' policy/ holds EMA
+    ema_decay: float = checked(0.0, "in [0, 1)", lambda v: 0 <= v < 1)
+    save_every: int = checked(100, "> 0", positive)  # checkpoint every N optimizer steps (and at the end)
+    keep_last: int = checked(2, "> 0", positive)  # checkpoints kept
+    log_every: int = checked(10, "> 0", positive)  # tracker logging period in steps
     seed: int = 0  # data order, training noise and initial weights
-    mixed_precision: str = "auto"  # 'auto' = bf16 on GPUs that support it, fp32 on CPU
-    tracker: str = "tensorboard"  # 'tensorboard' | 'wandb' (when installed) | 'none'
+    # 'auto' = bf16 on GPUs that support it, fp32 on CPU; no fp16: its loss scaler would need saving for exact resumes
+    mixed_precision: Literal["auto", "no", "bf16"] = "auto"
+    tracker: Literal["tensorboard", "wandb", "none"] = "tensorboard"  # wandb when installed
     num_workers: int = 0  # DataLoader workers
     resume: bool = False  # continue from the latest checkpoint in output_dir
     overwrite: bool = False  # delete another run's checkpoints in output_dir and start over
     feature_cache: bool = True  # finetune='frozen' only: train on backbone features computed once per frame
     feature_cache_dir: str = ""  # where feature caches live ("" = <output_dir>/feature_cache); keyed, safe to share
-    feature_cache_dtype: str = "float16"  # storage of cached hidden states: 'float16' | 'float32'
+    feature_cache_dtype: Literal["float16", "float32"] = "float16"  # storage of cached hidden states
 
     def __post_init__(self):
-        for name in ("max_steps", "batch_size", "grad_accum", "save_every", "keep_last", "log_every"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)}")
-        if self.mixed_precision not in MIXED_PRECISION:
-            raise ValueError(
-                f"TrainConfig.mixed_precision must be one of {MIXED_PRECISION}, got {self.mixed_precision!r}"
-            )
-        if self.tracker not in TRACKERS:
-            raise ValueError(f"TrainConfig.tracker must be one of {TRACKERS}, got {self.tracker!r}")
-        if not 0 <= self.min_lr_ratio <= 1 or self.warmup_steps < 0 or self.weight_decay < 0 or self.grad_clip < 0:
-            raise ValueError(
-                "TrainConfig: min_lr_ratio must be in [0, 1] and warmup_steps, weight_decay, grad_clip >= 0, got "
-                f"{self.min_lr_ratio}, {self.warmup_steps}, {self.weight_decay}, {self.grad_clip}"
-            )
-        if not 0 <= self.ema_decay < 1:
-            raise ValueError(f"TrainConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
-        if self.feature_cache_dtype not in FEATURE_CACHE_DTYPES:
-            choices, got = FEATURE_CACHE_DTYPES, self.feature_cache_dtype
-            raise ValueError(f"TrainConfig.feature_cache_dtype must be one of {choices}, got {got!r}")
+        validate(self)  # the field rules above; the cross-field one follows
         if self.resume and self.overwrite:
             raise ValueError("choose one of --resume and --overwrite")
         self.betas = tuple(self.betas)

@@ -14,6 +14,8 @@ from typing import ClassVar
 import torch
 from torch import nn
 
+from vla_adapter.fields import checked, non_negative, positive, validate
+
 
 @dataclass
 class BackboneFeatures:
@@ -42,30 +44,14 @@ class BackboneFeatures:
 class HeadConfig:
     """Fields every head has. Subclasses add their own, one comment each, validated in __post_init__."""
 
-    action_dim: int  # A: real action dims per step
-    horizon: int  # H: actions per chunk
-    feature_dim: int  # D: width of the backbone hidden states
-    state_dim: int = 0  # S: robot state dims (0 = the head takes no state)
-    num_taps: int = 3  # K: backbone layers the features hold
+    action_dim: int = checked(rule="> 0", ok=positive)  # A: real action dims per step
+    horizon: int = checked(rule="> 0", ok=positive)  # H: actions per chunk
+    feature_dim: int = checked(rule="> 0", ok=positive)  # D: width of the backbone hidden states
+    state_dim: int = checked(0, ">= 0", non_negative)  # S: robot state dims (0 = the head takes no state)
+    num_taps: int = checked(3, "> 0", positive)  # K: backbone layers the features hold
 
     def __post_init__(self):
-        for name in ("action_dim", "horizon", "feature_dim", "num_taps"):
-            check_positive(self, name)
-        if self.state_dim < 0:
-            raise ValueError(f"{type(self).__name__}.state_dim must be >= 0, got {self.state_dim}")
-
-
-def check_positive(cfg, *names: str) -> None:
-    for name in names:
-        value = getattr(cfg, name)
-        if not value > 0:
-            raise ValueError(f"{type(cfg).__name__}.{name} must be > 0, got {value!r}")
-
-
-def check_choice(cfg, name: str, choices) -> None:
-    value = getattr(cfg, name)
-    if value not in choices:
-        raise ValueError(f"{type(cfg).__name__}.{name} must be one of {sorted(choices)}, got {value!r}")
+        validate(self)  # every field rule of the subclass too (Literal choices, checked fields)
 
 
 class ActionHead(nn.Module):

@@ -24,11 +24,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Literal
 
 import torch
 
-from vla_adapter.heads.base import ActionHead, HeadConfig, check_choice, expand_action_mask, register_head
-from vla_adapter.heads.flow import masked_mse
+from vla_adapter.heads.base import ActionHead, HeadConfig, expand_action_mask, register_head
+from vla_adapter.heads.flow import Network, masked_mse
 
 
 def squared_cosine_alphas_cumprod(num_train_steps: int, max_beta: float = 0.999) -> torch.Tensor:
@@ -50,19 +51,15 @@ def ddim_timesteps(num_train_steps: int, num_steps: int) -> list[int]:
 
 @dataclass
 class DiffusionHeadConfig(HeadConfig):
-    network: str = "groot"  # the noise-prediction network: 'groot' (DiT) | 'pi' (action expert)
+    network: Network = "groot"  # the noise-prediction network: 'groot' (DiT) | 'pi' (action expert)
     network_options: dict = field(default_factory=dict)  # its architecture options (e.g. {"width": 128})
     num_train_steps: int = 100  # K, Diffusion Policy's
     num_steps: int = 10  # default DDIM steps at inference
     clip_sample: float = 5.0  # |x1 estimate| bound in normalized units (0 = no clipping)
-    prediction: str = "sample"  # what the network predicts: 'sample' (x1 itself) | 'epsilon' (the noise, DP's)
+    prediction: Literal["sample", "epsilon"] = "sample"  # what the network predicts: x1 itself | the noise (DP's)
 
     def __post_init__(self):
         super().__post_init__()
-        from vla_adapter.heads.flow_inn import VELOCITY_NETS
-
-        check_choice(self, "network", VELOCITY_NETS)
-        check_choice(self, "prediction", ("epsilon", "sample"))
         if self.num_train_steps < 2 or not 1 <= self.num_steps <= self.num_train_steps or self.clip_sample < 0:
             raise ValueError(
                 f"DiffusionHeadConfig: need num_train_steps >= 2, 1 <= num_steps <= num_train_steps and "

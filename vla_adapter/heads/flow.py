@@ -11,13 +11,17 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Literal, get_args
 
 import torch
 from torch import nn
 
-from vla_adapter.heads.base import ActionHead, BackboneFeatures, HeadConfig, check_choice, expand_action_mask
+from vla_adapter.fields import checked, positive
+from vla_adapter.heads.base import ActionHead, BackboneFeatures, HeadConfig, expand_action_mask
 
-TIME_SCHEDULES = ("uniform", "openpi_beta", "groot_beta")
+TimeSchedule = Literal["uniform", "openpi_beta", "groot_beta"]  # training times, see sample_time
+TIME_SCHEDULES = get_args(TimeSchedule)
+Network = Literal["groot", "pi"]  # the networks a head can run on: the GR00T-style DiT, the Pi-style expert
 
 
 def sample_time(
@@ -96,24 +100,13 @@ def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> 
 
 @dataclass
 class FlowHeadConfig(HeadConfig):
-    num_steps: int = 10  # default inference steps (sample_actions(num_steps=None))
-    time_schedule: str = "uniform"  # training times: 'uniform' | 'openpi_beta' | 'groot_beta'
-    time_beta_alpha: float = 1.5  # Beta(alpha, beta) of the beta schedules
-    time_beta_beta: float = 1.0
-    time_s: float = 0.999  # s of the beta schedules (keeps t away from the data end)
+    num_steps: int = checked(10, ">= 1", positive)  # default inference steps (sample_actions(num_steps=None))
+    time_schedule: TimeSchedule = "uniform"  # training times
+    time_beta_alpha: float = checked(1.5, "> 0", positive)  # Beta(alpha, beta) of the beta schedules
+    time_beta_beta: float = checked(1.0, "> 0", positive)
+    time_s: float = checked(0.999, "in (0, 1]", lambda v: 0 < v <= 1)  # s of the beta schedules (t off the data end)
     time_embedding: bool = True  # False: the network sees t = 0 always (the paper's point-cloud setting)
     zero_noise: bool = False  # True: x0 = 0 instead of Gaussian noise, in training and sampling
-
-    def __post_init__(self):
-        super().__post_init__()
-        if self.num_steps < 1:
-            raise ValueError(f"{type(self).__name__}.num_steps must be >= 1, got {self.num_steps}")
-        check_choice(self, "time_schedule", TIME_SCHEDULES)
-        if not (self.time_beta_alpha > 0 and self.time_beta_beta > 0 and 0 < self.time_s <= 1):
-            raise ValueError(
-                f"{type(self).__name__}: need time_beta_alpha > 0, time_beta_beta > 0 and 0 < time_s <= 1, got "
-                f"{self.time_beta_alpha}, {self.time_beta_beta}, {self.time_s}"
-            )
 
 
 class VelocityNet(nn.Module):

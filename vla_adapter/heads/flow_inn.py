@@ -26,13 +26,21 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from vla_adapter.heads.base import check_choice, check_positive, register_head
-from vla_adapter.heads.flow import FlowHeadConfig, FlowMatchingHead, masked_mse, one_step_estimate
+from vla_adapter.fields import checked, non_negative, positive
+from vla_adapter.heads.base import register_head
+from vla_adapter.heads.flow import (
+    FlowHeadConfig,
+    FlowMatchingHead,
+    Network,
+    TimeSchedule,
+    masked_mse,
+    one_step_estimate,
+)
 from vla_adapter.heads.groot import GrootDiT, GrootHeadConfig
-from vla_adapter.heads.inn import PARTITIONS, AdditiveCouplingINN
+from vla_adapter.heads.inn import AdditiveCouplingINN, Partition
 from vla_adapter.heads.pi import PiExpert, PiHeadConfig
 
-VELOCITY_NETS = {"groot": (GrootHeadConfig, GrootDiT), "pi": (PiHeadConfig, PiExpert)}
+VELOCITY_NETS = {"groot": (GrootHeadConfig, GrootDiT), "pi": (PiHeadConfig, PiExpert)}  # the names of flow.Network
 # Fields of the velocity network's config that belong to the flow, not to the network: taken from the head's.
 _FLOW_FIELDS = {f.name for f in dataclasses.fields(FlowHeadConfig)}
 
@@ -51,25 +59,20 @@ def network_config(name: str, options: dict, head_config, what: str = "velocity"
 
 @dataclass
 class FlowINNHeadConfig(FlowHeadConfig):
-    velocity_net: str = "groot"  # the velocity network: 'groot' (DiT) | 'pi' (action expert)
+    velocity_net: Network = "groot"  # the velocity network: 'groot' (DiT) | 'pi' (action expert)
     velocity: dict = field(default_factory=dict)  # its architecture options (e.g. {"width": 128, "num_blocks": 4})
-    inn_blocks: int = 4  # additive coupling blocks
-    inn_hidden: int = 256  # width of each coupling network
-    inn_partition: str = "alternate"  # 'alternate' | 'permute'
+    inn_blocks: int = checked(4, "> 0", positive)  # additive coupling blocks
+    inn_hidden: int = checked(256, "> 0", positive)  # width of each coupling network
+    inn_partition: Partition = "alternate"
     condition_adapter: bool = True  # condition the INN on pooled backbone features (the paper's LIBERO setting)
-    adapter_cond_dim: int = 64  # size of that conditioning vector
-    sphere_radius: float = 1.0  # r of the latent sphere (the paper normalizes to the unit sphere)
-    alpha: float = 1.0  # weight of the flow-matching loss
+    adapter_cond_dim: int = checked(64, "> 0", positive)  # size of that conditioning vector
+    sphere_radius: float = checked(1.0, "> 0", positive)  # r of the latent sphere (the paper: the unit sphere)
+    alpha: float = checked(1.0, ">= 0", non_negative)  # weight of the flow-matching loss
     num_steps: int = 1  # default inference steps
-    time_schedule: str = "uniform"  # t ~ U[0, 1], as in the paper
+    time_schedule: TimeSchedule = "uniform"  # t ~ U[0, 1], as in the paper
 
     def __post_init__(self):
         super().__post_init__()
-        check_choice(self, "velocity_net", VELOCITY_NETS)
-        check_choice(self, "inn_partition", PARTITIONS)
-        check_positive(self, "inn_blocks", "inn_hidden", "adapter_cond_dim", "sphere_radius")
-        if self.alpha < 0:
-            raise ValueError(f"FlowINNHeadConfig.alpha must be >= 0, got {self.alpha}")
         if self.horizon * self.action_dim < 2:
             raise ValueError("FlowINNHeadConfig needs horizon * action_dim >= 2 for the INN")
         self.velocity_config()  # validates the nested options now, with the network's own messages

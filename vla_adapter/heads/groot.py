@@ -15,32 +15,30 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from vla_adapter.heads.base import check_positive, register_head
-from vla_adapter.heads.flow import FlowHeadConfig, FlowMatchingHead, VelocityNet
+from vla_adapter.fields import checked, non_negative, positive
+from vla_adapter.heads.base import register_head
+from vla_adapter.heads.flow import FlowHeadConfig, FlowMatchingHead, TimeSchedule, VelocityNet
 from vla_adapter.heads.layers import MLP, AdaNorm, Block, sinusoidal_embedding, tap_of_layer
 
 
 @dataclass
 class GrootHeadConfig(FlowHeadConfig):
-    width: int = 256  # DiT token width (backbone tokens are projected to it)
-    num_blocks: int = 6  # DiT blocks, alternating cross- and self-attention (cross first)
-    num_heads: int = 4  # attention heads
-    mlp_ratio: float = 4.0  # MLP hidden = width * mlp_ratio
-    num_context_layers: int = 2  # self-attention layers over the backbone tokens (GR00T's vl_self_attention)
-    num_future_tokens: int = 8  # learned tokens between the state and the actions (GR00T: 32)
-    num_time_buckets: int = 1000  # t is discretized to floor(t * buckets) before embedding, as in GR00T; 0 = t itself
+    width: int = checked(256, "> 0", positive)  # DiT token width (backbone tokens are projected to it)
+    num_blocks: int = checked(6, "> 0", positive)  # DiT blocks, alternating cross- and self-attention (cross first)
+    num_heads: int = checked(4, "> 0", positive)  # attention heads
+    mlp_ratio: float = checked(4.0, "> 0", positive)  # MLP hidden = width * mlp_ratio
+    # self-attention layers over the backbone tokens (GR00T's vl_self_attention)
+    num_context_layers: int = checked(2, ">= 0", non_negative)
+    # learned tokens between the state and the actions (GR00T: 32)
+    num_future_tokens: int = checked(8, ">= 0", non_negative)
+    # t is discretized to floor(t * buckets) before embedding, as in GR00T; 0 = t itself
+    num_time_buckets: int = checked(1000, ">= 0", non_negative)
     num_steps: int = 4  # default inference steps
-    time_schedule: str = "groot_beta"  # GR00T's (s - Beta(1.5, 1)) / s with s = 0.999
+    time_schedule: TimeSchedule = "groot_beta"  # GR00T's (s - Beta(1.5, 1)) / s with s = 0.999
     state_in_adaln: bool = False  # also add the state's embedding to the adaLN conditioning (GR00T: token only)
 
     def __post_init__(self):
         super().__post_init__()
-        check_positive(self, "width", "num_blocks", "num_heads", "mlp_ratio")
-        if min(self.num_context_layers, self.num_future_tokens, self.num_time_buckets) < 0:
-            raise ValueError(
-                f"GrootHeadConfig: num_context_layers, num_future_tokens and num_time_buckets must be >= 0, "
-                f"got {self.num_context_layers}, {self.num_future_tokens}, {self.num_time_buckets}"
-            )
         if self.width % self.num_heads or self.width % 2:
             raise ValueError(
                 f"GrootHeadConfig.width {self.width} must be even and divisible by num_heads {self.num_heads}"

@@ -12,10 +12,13 @@ add them to an fp32 vector) and the inverse would no longer undo the forward map
 
 from __future__ import annotations
 
+from typing import Literal, get_args
+
 import torch
 from torch import nn
 
-PARTITIONS = ("alternate", "permute")
+Partition = Literal["alternate", "permute"]  # which entries each block keeps: every other one, or a random half
+PARTITIONS = get_args(Partition)
 
 
 class AdditiveCouplingINN(nn.Module):

@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 
 import torch
 
-from vla_adapter.heads.base import ActionHead, HeadConfig, check_choice, expand_action_mask, register_head
+from vla_adapter.heads.base import ActionHead, HeadConfig, expand_action_mask, register_head
+from vla_adapter.heads.flow import Network
 
 
 def _networks() -> dict:
@@ -28,13 +29,12 @@ def _networks() -> dict:
 
 @dataclass
 class L1HeadConfig(HeadConfig):
-    network: str = "groot"  # the decoder: 'groot' (DiT) | 'pi' (action expert)
+    network: Network = "groot"  # the decoder: 'groot' (DiT) | 'pi' (action expert)
     network_options: dict = field(default_factory=dict)  # its architecture options (e.g. {"width": 128})
     num_steps: int = 1  # for the common interface only: the chunk is decoded in one pass whatever it is
 
     def __post_init__(self):
         super().__post_init__()
-        check_choice(self, "network", _networks())
         self.network_config()  # validates the nested options now, with the network's own messages
 
     def network_config(self):

@@ -35,28 +35,24 @@ from dataclasses import dataclass
 
 import torch
 
+from vla_adapter.fields import checked, positive
 from vla_adapter.heads.base import register_head
-from vla_adapter.heads.flow import interpolate, masked_mse, sample_time
+from vla_adapter.heads.flow import TimeSchedule, interpolate, masked_mse, sample_time
 from vla_adapter.heads.meanflow import MeanFlowHead, MeanFlowHeadConfig
 
 
 @dataclass
 class ManiFlowHeadConfig(MeanFlowHeadConfig):
-    consistency_fraction: float = 0.25  # share of training samples with the consistency target (ManiFlow's)
-    denoise_timesteps: int = 10  # consistency times t on the grid {0, 1/K, ..., (K-1)/K}
-    time_schedule: str = "openpi_beta"  # flow samples' times: s * Beta(1, 1.5), ManiFlow's beta schedule
+    # share of training samples with the consistency target (ManiFlow's)
+    consistency_fraction: float = checked(0.25, "in [0, 1]", lambda v: 0 <= v <= 1)
+    denoise_timesteps: int = checked(10, ">= 1", positive)  # consistency times t on the grid {0, 1/K, ..., (K-1)/K}
+    time_schedule: TimeSchedule = "openpi_beta"  # flow samples' times: s * Beta(1, 1.5), ManiFlow's beta schedule
     interval_fraction: float = 0.0  # MeanFlow's; not used here (the consistency share is consistency_fraction)
 
     def __post_init__(self):
         super().__post_init__()
         if self.interval_fraction:
             raise ValueError("ManiFlowHeadConfig has no interval_fraction (MeanFlow's); set consistency_fraction")
-        if not 0 <= self.consistency_fraction <= 1:
-            raise ValueError(
-                f"ManiFlowHeadConfig.consistency_fraction must be in [0, 1], got {self.consistency_fraction}"
-            )
-        if self.denoise_timesteps < 1:
-            raise ValueError(f"ManiFlowHeadConfig.denoise_timesteps must be >= 1, got {self.denoise_timesteps}")
 
 
 def consistency_target(jump, x0, x1, t, dt):

@@ -31,8 +31,17 @@ import torch
 from torch import nn
 from torch.nn.attention import SDPBackend, sdpa_kernel
 
-from vla_adapter.heads.base import check_choice, expand_action_mask, register_head
-from vla_adapter.heads.flow import FlowHeadConfig, FlowMatchingHead, interpolate, masked_mse, sample_time
+from vla_adapter.fields import checked
+from vla_adapter.heads.base import expand_action_mask, register_head
+from vla_adapter.heads.flow import (
+    FlowHeadConfig,
+    FlowMatchingHead,
+    Network,
+    TimeSchedule,
+    interpolate,
+    masked_mse,
+    sample_time,
+)
 from vla_adapter.heads.flow_inn import VELOCITY_NETS, network_config
 from vla_adapter.heads.layers import MLP, sinusoidal_embedding
 
@@ -50,17 +59,15 @@ def meanflow_target(u_fn, x_t: torch.Tensor, t: torch.Tensor, r: torch.Tensor, v
 
 @dataclass
 class MeanFlowHeadConfig(FlowHeadConfig):
-    velocity_net: str = "groot"  # the network of u: 'groot' (DiT) | 'pi' (action expert, adaptive norms)
+    velocity_net: Network = "groot"  # the network of u: 'groot' (DiT) | 'pi' (action expert, adaptive norms)
     velocity: dict = field(default_factory=dict)  # its architecture options (e.g. {"width": 128, "num_blocks": 4})
-    interval_fraction: float = 0.25  # share of training samples with r > t (the rest: r = t, flow matching)
+    # share of training samples with r > t (the rest: r = t, flow matching)
+    interval_fraction: float = checked(0.25, "in [0, 1]", lambda v: 0 <= v <= 1)
     num_steps: int = 1  # default inference steps
-    time_schedule: str = "uniform"
+    time_schedule: TimeSchedule = "uniform"
 
     def __post_init__(self):
         super().__post_init__()
-        check_choice(self, "velocity_net", VELOCITY_NETS)
-        if not 0 <= self.interval_fraction <= 1:
-            raise ValueError(f"MeanFlowHeadConfig.interval_fraction must be in [0, 1], got {self.interval_fraction}")
         what = type(self).__name__
         if self.zero_noise or not self.time_embedding:
             raise ValueError(f"{what} needs Gaussian noise and the time embedding (zero_noise=False, "

@@ -10,31 +10,32 @@ an MLP (pi0) or through adaptive norms in every layer (pi0.5). 10 Euler steps by
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from torch import nn
 
-from vla_adapter.heads.base import check_choice, check_positive, register_head
-from vla_adapter.heads.flow import FlowHeadConfig, FlowMatchingHead, VelocityNet
+from vla_adapter.fields import checked, positive
+from vla_adapter.heads.base import register_head
+from vla_adapter.heads.flow import FlowHeadConfig, FlowMatchingHead, TimeSchedule, VelocityNet
 from vla_adapter.heads.layers import MLP, Block, sinusoidal_embedding, tap_of_layer
 
 
 @dataclass
 class PiHeadConfig(FlowHeadConfig):
-    width: int = 256  # expert token width
-    num_layers: int = 6  # expert layers, grouped over the K taps
-    num_heads: int = 4  # attention heads (width must divide evenly)
-    mlp_ratio: float = 4.0  # expert MLP hidden = width * mlp_ratio
-    time_conditioning: str = "mlp"  # 'mlp' (pi0: time fused into action tokens) | 'adanorm' (pi0.5)
-    time_min_period: float = 4e-3  # sinusoidal time embedding periods, openpi's values
-    time_max_period: float = 4.0
+    width: int = checked(256, "> 0", positive)  # expert token width
+    num_layers: int = checked(6, "> 0", positive)  # expert layers, grouped over the K taps
+    num_heads: int = checked(4, "> 0", positive)  # attention heads (width must divide evenly)
+    mlp_ratio: float = checked(4.0, "> 0", positive)  # expert MLP hidden = width * mlp_ratio
+    # 'mlp' (pi0: time fused into action tokens) | 'adanorm' (pi0.5)
+    time_conditioning: Literal["mlp", "adanorm"] = "mlp"
+    time_min_period: float = checked(4e-3, "> 0", positive)  # sinusoidal time embedding periods, openpi's values
+    time_max_period: float = checked(4.0, "> 0", positive)
     num_steps: int = 10  # default inference steps
-    time_schedule: str = "openpi_beta"  # openpi's Beta(1.5, 1), converted to our time convention
+    time_schedule: TimeSchedule = "openpi_beta"  # openpi's Beta(1.5, 1), converted to our time convention
 
     def __post_init__(self):
         super().__post_init__()
-        check_positive(self, "width", "num_layers", "num_heads", "mlp_ratio", "time_min_period", "time_max_period")
-        check_choice(self, "time_conditioning", ("mlp", "adanorm"))
         if self.width % self.num_heads or self.width % 2:
             raise ValueError(
                 f"PiHeadConfig.width {self.width} must be even and divisible by num_heads {self.num_heads}"
