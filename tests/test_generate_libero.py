@@ -174,12 +174,11 @@ def test_replaying_a_stored_demonstration_through_the_evaluator_succeeds(tmp_pat
 
     class Replay:
         config = SimpleNamespace(n_action_steps=8, image_keys=["observation.images.image"])
-        last_timing: dict = {}
 
         def reset(self):
             self.t = 0
 
-        def select_action(self, batch, num_steps=None):
+        def select_action(self, batch, num_steps=None, **_):  # generator, timing: nothing to draw or time
             self.t += 1
             return actions[min(self.t - 1, len(actions) - 1)][None]  # (1, 7)
 

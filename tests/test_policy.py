@@ -302,3 +302,26 @@ def test_inn_permutation_follows_config_seed():
     a, again, other = splits(0), splits(0), splits(1)
     assert all(torch.equal(x, y) for x, y in zip(a, again, strict=True))
     assert any(not torch.equal(x, y) for x, y in zip(a, other, strict=True))
+
+
+@pytest.mark.parametrize("head", ["flow_inn", "diffusion"])
+def test_a_generator_gives_the_noise_the_global_seed_gave_and_leaves_the_global_rng_alone(head):
+    """The evaluator's per-episode torch.Generator: the same chunk as seeding the global RNG with that seed did
+    (so results of older evaluations stay reproducible), another seed another chunk, the caller's RNG untouched;
+    timing is filled only when asked for."""
+    torch.manual_seed(0)
+    policy = make_policy(head).eval()
+    obs = make_batch(with_action=False)
+    torch.manual_seed(5)
+    seeded = policy.predict_action_chunk(obs, num_steps=2)
+    torch.manual_seed(11)
+    before = torch.get_rng_state()
+    timing: dict = {}
+    drawn = policy.predict_action_chunk(obs, num_steps=2, generator=torch.Generator().manual_seed(5), timing=timing)
+    assert torch.equal(drawn, seeded) and torch.equal(torch.get_rng_state(), before)
+    other = policy.predict_action_chunk(obs, num_steps=2, generator=torch.Generator().manual_seed(6))
+    assert not torch.allclose(other, seeded)
+    assert set(timing) == {"backbone_ms", "head_ms"} and min(timing.values()) > 0
+    policy.reset()
+    first = policy.select_action(obs, num_steps=2, generator=torch.Generator().manual_seed(5))
+    assert torch.equal(first, seeded[:, 0])

@@ -13,7 +13,8 @@ Protocol (the constants live in ``envs/libero.py`` and ``envs/metaworld.py``):
   drawn with ``seed``, at most 500 steps (``max_path_length``), success = ``info["success"]``.
   IMPORTANT: the generator draws its positions the same way (attempt k -> positions k mod 50, with the
   policy's seed), so with the same seed the evaluation positions overlap the training ones.
-- Every episode: ``policy.reset()``, then ``policy.select_action(obs, num_steps=N)`` every step, so
+- Every episode: ``policy.reset()``, then ``policy.select_action(obs, num_steps=N)`` every step (the heads' noise
+  from a generator seeded with ``episode_seed(seed, episode)``), so
   ``n_action_steps`` actions of each predicted chunk are executed; it stops at success or max steps.
   ``max_steps`` overrides the suite's limit (for tests and quick runs); it is recorded per episode.
 
@@ -73,9 +74,10 @@ def policy_observation(obs: dict, env, image_keys: list[str], append_object_stat
     images uint8 (1, H, W, 3), ``observation.state`` (1, S) float32, ``task`` [str]."""
     import torch
 
-    state = obs["observation.state"]
-    if append_object_state:  # as recipes.load_data: robot state, then the object state
-        state = np.concatenate([state, env.environment_state()])
+    from vla_adapter.data.chunking import OBJECT_STATE, state_keys
+
+    parts = {**obs, OBJECT_STATE: env.environment_state()} if append_object_state else obs
+    state = np.concatenate([parts[k] for k in state_keys(append_object_state)])  # as training stacks it
     batch = {k: torch.from_numpy(np.ascontiguousarray(obs[k]))[None] for k in image_keys}
     batch["observation.state"] = torch.from_numpy(state.astype(np.float32))[None]
     batch["task"] = [obs["task"]]
@@ -200,8 +202,9 @@ def _append(path: Path, rec: dict) -> None:
 
 # ---------------------------------------------------------------- one episode
 def run_episode(policy, env, episode: int, num_steps: int, max_steps: int, append_object_state: bool,
-                video_frames: list | None = None) -> dict:  # fmt: skip
-    """One closed-loop episode through ``envs.rollout``: {success, env_steps, sim_steps, policy_ms_per_chunk}."""
+                video_frames: list | None = None, generator=None) -> dict:  # fmt: skip
+    """One closed-loop episode through ``envs.rollout``: {success, env_steps, sim_steps, policy_ms_per_chunk}.
+    ``generator``: the heads' noise (the evaluator seeds one per episode; None: the global RNG)."""
     import torch
 
     cfg = policy.config
@@ -214,11 +217,12 @@ def run_episode(policy, env, episode: int, num_steps: int, max_steps: int, appen
         nonlocal batch
         if step % cfg.n_action_steps == 0:  # the queue is empty: the policy reads this observation
             batch = policy_observation(obs, env, cfg.image_keys, append_object_state)
+            timing: dict = {}
             t0 = time.perf_counter()
             with torch.no_grad():
-                action = policy.select_action(batch, num_steps=num_steps)
+                action = policy.select_action(batch, num_steps=num_steps, generator=generator, timing=timing)
             chunk_ms.append((time.perf_counter() - t0) * 1e3)
-            backbone_ms.append(policy.last_timing.get("backbone_ms", float("nan")))
+            backbone_ms.append(timing.get("backbone_ms", float("nan")))
         else:
             action = policy.select_action(batch, num_steps=num_steps)  # popped from the queue; batch unused
         action = action[0].float().cpu().numpy()
@@ -317,6 +321,7 @@ def evaluate(
         policy = RemotePolicy(policy_server)
         digest, source = policy.metadata.get("checkpoint_sha256", "unknown"), policy_server
     policy_cfg = policy.config
+    policy_device = "cpu" if policy_server is not None else policy.device
     resolution, fast_render = _as_trained(policy.training_data, kind, task_list, cfg.resolution, cfg.fast_render,
                                           range(first_episode, first_episode + episodes_per_task), seed)  # fmt: skip
     append = state_layout(kind, policy_cfg.state_dim)
@@ -365,8 +370,9 @@ def evaluate(
                         env_task = task
                     limit = max_steps or env.max_steps
                     rec["max_steps"] = limit
-                    torch.manual_seed(episode_seed(seed, i))  # the heads' noise, reproducible per episode
-                    rec.update(run_episode(policy, env, i, n, limit, append, frames), error=None)
+                    # the heads' noise, reproducible per episode (a served policy draws its own)
+                    gen = torch.Generator(policy_device).manual_seed(episode_seed(seed, i))
+                    rec.update(run_episode(policy, env, i, n, limit, append, frames, gen), error=None)
                 except Exception as e:  # noqa: BLE001 - recorded, and the run goes on
                     rec.update(success=False, error=f"{type(e).__name__}: {e}")
                     rec.setdefault("env_steps", None)

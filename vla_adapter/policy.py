@@ -3,7 +3,7 @@
     policy = VLAPolicy(PolicyConfig(head="flow_inn"), stats=stats)
     loss = policy(batch)["loss"]                      # training
     chunk = policy.predict_action_chunk(obs)          # (B, H, A) in robot units; backbone runs once
-    policy.last_timing                                # {"backbone_ms", "head_ms"} of that call
+    chunk = policy.predict_action_chunk(obs, generator=g, timing=t)   # noise from g; t = {backbone_ms, head_ms}
     action = policy.select_action(obs)                # (B, A), from a queue refilled every n_action_steps
     policy.save_pretrained(d); VLAPolicy.from_pretrained(d)   # or a hub id; policy.push_to_hub("user/repo")
     optimizer = torch.optim.AdamW(policy.get_optim_params())   # backbone_lr and head_lr groups
@@ -68,6 +68,10 @@ def normalized_dims(config: PolicyConfig) -> dict[str, int]:
     return {config.action_key: config.action_dim, **({config.state_key: config.state_dim} if config.state_dim else {})}
 
 
+def _no_clock() -> float:
+    return 0.0
+
+
 class VLAPolicy(nn.Module):
     def __init__(
         self, config: PolicyConfig, stats: dict | Normalizer | None = None, backbone: VLMBackbone | None = None
@@ -110,7 +114,6 @@ class VLAPolicy(nn.Module):
             # non-reentrant: works when the inputs need no grad (LoRA on a frozen embedding)
             base.activation_checkpointing_enable(activation_checkpointing_kwargs={"use_reentrant": False})
         self._queue: deque[torch.Tensor] = deque()
-        self.last_timing: dict[str, float] = {}  # the last predict_action_chunk's backbone_ms / head_ms
 
     def get_optim_params(self) -> list[dict]:
         """Parameter groups for a torch optimizer: the backbone's trainable parameters at ``backbone_lr``
@@ -219,19 +222,29 @@ class VLAPolicy(nn.Module):
 
     # ---------------------------------------------------------------- inference
     @torch.no_grad()
-    def predict_action_chunk(self, obs: dict, num_steps: int | None = None, noise: torch.Tensor | None = None):
-        """(B, H, A) in robot units. The backbone runs once, whatever ``num_steps`` is. Numpy arrays in ``obs``
-        are taken as tensors."""
+    def predict_action_chunk(
+        self,
+        obs: dict,
+        num_steps: int | None = None,
+        noise: torch.Tensor | None = None,  # (B, H, A): the head's initial noise
+        generator: torch.Generator | None = None,  # draws it where no noise is given (None: the global RNG)
+        timing: dict | None = None,  # filled with backbone_ms / head_ms (synchronizing a GPU), when given
+    ) -> torch.Tensor:
+        """(B, H, A) in robot units: preprocess (processor, normalized state) -> backbone once, whatever
+        ``num_steps`` is -> head -> unnormalize (and snap discrete dims). Numpy arrays in ``obs`` are taken as
+        tensors."""
         obs = as_tensors(obs)
         b = self._check_batch(obs, training=False)
         if noise is not None:
             _check_tensor(noise, (b, self.config.horizon, self.config.action_dim), "noise")
-        t0 = self._clock()
+        clock = self._clock if timing is not None else _no_clock
+        t0 = clock()
         features = self.encode(obs)
-        t1 = self._clock()
-        chunk = self.head.sample_actions(features, self._state(obs), num_steps=num_steps, noise=noise)
+        t1 = clock()
+        chunk = self.head.sample_actions(features, self._state(obs), num_steps, noise=noise, generator=generator)
         chunk = snap(self.normalizer.unnormalize(self.config.action_key, chunk), self.config.action_values)
-        self.last_timing = {"backbone_ms": (t1 - t0) * 1e3, "head_ms": (self._clock() - t1) * 1e3}
+        if timing is not None:
+            timing.update(backbone_ms=(t1 - t0) * 1e3, head_ms=(clock() - t1) * 1e3)
         return chunk
 
     def _clock(self) -> float:
@@ -241,10 +254,15 @@ class VLAPolicy(nn.Module):
         return time.perf_counter()
 
     @torch.no_grad()
-    def select_action(self, obs: dict, num_steps: int | None = None) -> torch.Tensor:
-        """(B, A): the next action of the current chunk; a new chunk every ``n_action_steps`` calls."""
+    def select_action(
+        self, obs: dict, num_steps: int | None = None, generator: torch.Generator | None = None,
+        timing: dict | None = None,
+    ) -> torch.Tensor:  # fmt: skip
+        """(B, A): the next action of the current chunk; a new chunk every ``n_action_steps`` calls
+        (``generator`` / ``timing``: as ``predict_action_chunk``'s, used when a chunk is predicted)."""
         if not self._queue:
-            chunk = self.predict_action_chunk(obs, num_steps=num_steps)[:, : self.config.n_action_steps]
+            chunk = self.predict_action_chunk(obs, num_steps=num_steps, generator=generator, timing=timing)
+            chunk = chunk[:, : self.config.n_action_steps]
             self._queue.extend(chunk.transpose(0, 1))  # n_action_steps tensors of (B, A)
         return self._queue.popleft()
 

@@ -26,11 +26,12 @@ from pathlib import Path
 
 from vla_adapter import files
 from vla_adapter.config import PolicyConfig, coerce
+from vla_adapter.data.chunking import OBJECT_STATE
+from vla_adapter.data.chunking import state_keys as policy_state_keys
 from vla_adapter.fields import checked, choices, field_rule, non_negative, positive, validate
 from vla_adapter.train import NonFiniteLoss, TrainConfig, TrainingError
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
-OBJECT_STATE = "observation.environment_state"  # the privileged object state the scripted generator records
 # The metaworld preset's tasks, hard to trivial for a learned policy (measured with pi); make eval uses them too.
 METAWORLD_TASKS = ["reach-v3", "push-v3", "button-press-topdown-v3", "drawer-close-v3"]
 
@@ -362,7 +363,7 @@ def load_data(cfg: RecipeConfig):
             print(f"note: {root} has no {OBJECT_STATE!r}; training without the privileged object state")
         data = dataclasses.replace(data, append_object_state=has_object_state)
         cfg.data = data
-    state_keys = [STATE] + ([OBJECT_STATE] if data.append_object_state else [])
+    state_keys = policy_state_keys(data.append_object_state)
     stats, binary = compute_stats(ds, keys=[ACTION, *state_keys])
     if isinstance(root, Path) and PartialState().is_main_process:
         save_stats(stats, root)

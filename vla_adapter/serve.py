@@ -169,11 +169,12 @@ class PolicyServer:
 
         batch = request_batch(obs, self.policy.config)
         steps = _num_steps(obs, self.num_steps)
+        split: dict = {}
         with self._lock, torch.no_grad():
             t0 = time.perf_counter()
-            chunk = self.policy.predict_action_chunk(batch, num_steps=steps)  # (1, H, A) robot units
+            chunk = self.policy.predict_action_chunk(batch, num_steps=steps, timing=split)  # (1, H, A) robot units
             infer_ms = (time.perf_counter() - t0) * 1e3
-        timing = {"infer_ms": infer_ms, **{k: float(v) for k, v in self.policy.last_timing.items()}}
+        timing = {"infer_ms": infer_ms, **{k: float(v) for k, v in split.items()}}
         return {"actions": chunk[0].float().cpu().numpy(), "policy_timing": timing}
 
     def _handle(self, conn) -> None:
@@ -265,7 +266,8 @@ def serve(checkpoint: str, host: str = "0.0.0.0", port: int = 8000, num_steps: i
 # ---------------------------------------------------------------- the client our evaluator uses
 class RemotePolicy:
     """The policy contract over a socket: ``select_action(batch, num_steps)`` -> (1, A), ``reset()``, ``config``
-    (the served policy's), ``training_data``, ``last_timing`` (the server's split of its inference time)."""
+    (the served policy's), ``training_data``. ``timing``, when given, gets the server's split of its inference
+    time; a ``generator`` cannot cross the socket (openpi's protocol has no seed): the server draws its own noise."""
 
     def __init__(self, uri: str, timeout: float = 30.0):
         _require_extra()
@@ -284,10 +286,11 @@ class RemotePolicy:
         self.uri = uri
         self.config = PolicyConfig.from_dict(self.metadata["policy_config"], where=f"{uri} metadata")
         self.training_data = self.metadata.get("training_data", {})
-        self.last_timing: dict = {}
         self._queue: collections.deque = collections.deque()
 
-    def predict_action_chunk(self, batch: dict, num_steps: int | None = None) -> np.ndarray:
+    def predict_action_chunk(
+        self, batch: dict, num_steps: int | None = None, generator=None, timing: dict | None = None
+    ) -> np.ndarray:
         """(1, H, A) for a batch of one, as ``VLAPolicy.predict_action_chunk`` returns it."""
         obs = {k: (v[0].numpy() if hasattr(v, "numpy") else v[0]) for k, v in batch.items()}
         if num_steps is not None:
@@ -297,14 +300,15 @@ class RemotePolicy:
         if isinstance(reply, str):
             raise RuntimeError(f"policy server {self.uri}: {reply.strip()}")
         reply = unpackb(reply)
-        self.last_timing = dict(reply.get("policy_timing", {}))
+        if timing is not None:
+            timing.update(reply.get("policy_timing", {}))
         return np.asarray(reply["actions"], dtype=np.float32)[None]
 
-    def select_action(self, batch: dict, num_steps: int | None = None):
+    def select_action(self, batch: dict, num_steps: int | None = None, generator=None, timing: dict | None = None):
         import torch
 
         if not self._queue:
-            chunk = self.predict_action_chunk(batch, num_steps)[0, : self.config.n_action_steps]  # (n, A)
+            chunk = self.predict_action_chunk(batch, num_steps, timing=timing)[0, : self.config.n_action_steps]
             self._queue.extend(torch.from_numpy(a.copy())[None] for a in chunk)
         return self._queue.popleft()
 

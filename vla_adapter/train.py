@@ -116,7 +116,10 @@ class RankBatches(torch.utils.data.Sampler):
 
 
 def sample_randomness(head, positions: range, seed: int, device) -> tuple[torch.Tensor, torch.Tensor]:
-    """Flow noise (B, H, A) and time (B,) of each sample, a function of (seed, position) only."""
+    """Flow noise (B, H, A) and time (B,) of each sample, a function of (seed, position) only.
+
+    The global CPU generator, forked and restored, rather than a torch.Generator passed to the head: the Beta
+    time schedules sample through torch.distributions, which take no generator (inference takes one)."""
     noises, times = [], []
     for p in positions:
         with torch.random.fork_rng(devices=[]):  # only the CPU generator is touched, and restored after

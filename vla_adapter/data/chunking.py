@@ -17,6 +17,15 @@ import torch
 
 from vla_adapter.data.lerobot import ACTION, STATE, TASK, LeRobotDataset
 
+OBJECT_STATE = "observation.environment_state"  # the privileged object state the scripted generator records
+
+
+def state_keys(append_object_state: bool) -> list[str]:
+    """The keys concatenated, in order, into the policy's ``observation.state``: the robot state, then (when
+    appended) the object state. Training (``ChunkedDataset(state_keys=...)``) and evaluation
+    (``evaluate.policy_observation``) both build the state from this one list."""
+    return [STATE, OBJECT_STATE] if append_object_state else [STATE]
+
 
 def chunk_indices(start: int, end: int, row: int, horizon: int) -> tuple[np.ndarray, np.ndarray]:
     """Rows of the next ``horizon`` actions of frame ``row`` in the episode [start, end), and the pad mask."""

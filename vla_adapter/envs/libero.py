@@ -237,15 +237,20 @@ class LiberoEnv:
     def object_names(self) -> list[str]:
         return list(self.env.env.objects_dict)
 
+    def target_and_basket(self) -> tuple[str, str]:
+        """The task's object to pick and the basket to place it in (the bddl's objects of interest): what the
+        privileged state describes and what the scripted expert acts on."""
+        interest = self.env.env.obj_of_interest
+        return interest[0], next(n for n in interest[1:] if "basket" in n)
+
     def environment_state(self) -> np.ndarray:
         """(20,) ``observation.environment_state`` (``ENVIRONMENT_STATE_NAMES``), the one place it is built: target
         object pos + xyzw quat, the basket's, then object - hand and basket - hand positions, with the target
-        and basket chosen as ``LiberoObjectExpert.reset`` chooses them. The relative positions repeat what the
+        and basket of ``target_and_basket`` (the expert's). The relative positions repeat what the
         poses and the robot state hold, in the frame a controller acts in: a two-layer MLP on the state,
         evaluated on held-out starts, succeeded 36/50 without them and 46/50 with them."""
-        inner, o = self.env.env, self.raw_obs
-        target = inner.obj_of_interest[0]
-        basket = next(n for n in inner.obj_of_interest[1:] if "basket" in n)
+        o = self.raw_obs
+        target, basket = self.target_and_basket()
         eef = o["robot0_eef_pos"]
         parts = [o[f"{target}_pos"], o[f"{target}_quat"], o[f"{basket}_pos"], o[f"{basket}_quat"]]
         parts += [o[f"{target}_pos"] - eef, o[f"{basket}_pos"] - eef]

@@ -73,9 +73,7 @@ class LiberoObjectExpert:
     """``expert.reset(env)`` after ``env.reset``; then ``expert.act(env) -> (7,)`` every step; ``done``."""
 
     def reset(self, env: LiberoEnv) -> None:
-        inner = env.env.env
-        self.target = inner.obj_of_interest[0]
-        self.basket = next(n for n in inner.obj_of_interest[1:] if "basket" in n)
+        self.target, self.basket = env.target_and_basket()
         pts = object_extent(env, self.target)
         bottom, top = pts[:, 2].min(), pts[:, 2].max()
         height = top - bottom

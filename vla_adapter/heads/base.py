@@ -83,6 +83,7 @@ class ActionHead(nn.Module):
         state: torch.Tensor | None = None,
         num_steps: int | None = None,
         noise: torch.Tensor | None = None,  # (B, H, A)
+        generator: torch.Generator | None = None,  # draws the noise where none is given (None: the global RNG)
     ) -> torch.Tensor:  # (B, H, A), normalized
         raise NotImplementedError
 

@@ -112,8 +112,9 @@ class DiffusionHead(ActionHead):
         loss = masked_mse(self._predict(x_k, k, ctx), target, mask)
         return {"loss": loss, "diffusion_loss": loss.detach()}
 
-    def sample_actions(self, features, state=None, num_steps=None, noise=None):
-        """DDIM, eta = 0, over ``num_steps`` trailing steps; ``noise`` (B, H, A) is x_{K-1} when given."""
+    def sample_actions(self, features, state=None, num_steps=None, noise=None, generator=None):
+        """DDIM, eta = 0, over ``num_steps`` trailing steps; ``noise`` (B, H, A) is x_{K-1} when given (else drawn
+        from ``generator``, or the global RNG)."""
         self.check_inputs(features, state)
         cfg = self.config
         num_steps = cfg.num_steps if num_steps is None else int(num_steps)
@@ -121,7 +122,7 @@ class DiffusionHead(ActionHead):
         shape = (b, cfg.horizon, cfg.action_dim)
         if noise is not None and tuple(noise.shape) != shape:
             raise ValueError(f"noise must be (B, H, A) = {shape}, got {tuple(noise.shape)}")
-        x = torch.randn(shape, device=features.hidden.device) if noise is None else noise
+        x = torch.randn(shape, generator=generator, device=features.hidden.device) if noise is None else noise
         x = x.to(features.hidden)
         ctx = self.net.encode(features, state)
         steps = ddim_timesteps(cfg.num_train_steps, num_steps)

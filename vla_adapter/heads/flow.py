@@ -125,8 +125,11 @@ class FlowMatchingHead(ActionHead):
     config: FlowHeadConfig
     net: VelocityNet
 
-    def initial_noise(self, like: torch.Tensor) -> torch.Tensor:
-        return torch.zeros_like(like) if self.config.zero_noise else torch.randn_like(like)
+    def initial_noise(self, like: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """x0 shaped as ``like``: zeros, or Gaussian from ``generator`` (None: the global RNG)."""
+        if self.config.zero_noise:
+            return torch.zeros_like(like)
+        return torch.randn(like.shape, generator=generator, dtype=like.dtype, device=like.device)
 
     def velocity(self, x_t: torch.Tensor, t: torch.Tensor, ctx: dict) -> torch.Tensor:
         return self.net(x_t, t if self.config.time_embedding else torch.zeros_like(t), ctx)
@@ -167,15 +170,16 @@ class FlowMatchingHead(ActionHead):
     def loss_terms(self, flow_loss, **_) -> dict[str, torch.Tensor]:
         return {"loss": flow_loss, "flow_loss": flow_loss.detach()}
 
-    def sample_actions(self, features, state=None, num_steps=None, noise=None):
-        """``noise`` (B, H, A) is x0 when given (same noise -> same actions); else zeros or Gaussian."""
+    def sample_actions(self, features, state=None, num_steps=None, noise=None, generator=None):
+        """``noise`` (B, H, A) is x0 when given (same noise -> same actions); else zeros or Gaussian (from
+        ``generator``, or the global RNG)."""
         self.check_inputs(features, state)
         cfg = self.config
         num_steps = cfg.num_steps if num_steps is None else int(num_steps)
         b = features.hidden.shape[0]
         shape = (b, cfg.horizon, cfg.action_dim)
         if noise is None:
-            x0 = self.initial_noise(features.hidden.new_empty(shape))
+            x0 = self.initial_noise(features.hidden.new_empty(shape), generator)
         elif tuple(noise.shape) != shape:
             raise ValueError(f"noise must be (B, H, A) = {shape}, got {tuple(noise.shape)}")
         else:

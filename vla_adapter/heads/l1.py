@@ -75,6 +75,7 @@ class L1Head(ActionHead):
         loss = err.sum() / mask.sum().clamp_min(1.0)
         return {"loss": loss, "l1_loss": loss.detach()}
 
-    def sample_actions(self, features, state=None, num_steps=None, noise=None):
+    def sample_actions(self, features, state=None, num_steps=None, noise=None, generator=None):
+        """The chunk in one pass: no noise, so ``noise`` / ``generator`` change nothing."""
         self.check_inputs(features, state)
         return self._decode(features, state)
