@@ -130,8 +130,9 @@ def _preset_debug(head: str) -> RecipeConfig:
     """Seconds, end to end: one task, one episode, a few steps (tests use it)."""
     cfg = _preset_default(head)
     cfg.policy.image_size = 32
-    cfg.train = TrainConfig(output_dir=f"outputs/debug_{head}", max_steps=4, batch_size=2, save_every=2, warmup_steps=1)
-    cfg.data = DataConfig(tasks=[0], episodes_per_task=1, resolution=32, append_object_state=None)
+    cfg.train = dataclasses.replace(cfg.train, output_dir=f"outputs/debug_{head}", max_steps=4, batch_size=2,
+                                    save_every=2, keep_last=2, warmup_steps=1, ema_decay=0.0)  # fmt: skip
+    cfg.data = dataclasses.replace(cfg.data, tasks=[0], episodes_per_task=1, resolution=32)
     return cfg
 
 
@@ -148,8 +149,8 @@ def _preset_metaworld(head: str) -> RecipeConfig:
     cfg = _preset_default(head)
     cfg.policy = dataclasses.replace(cfg.policy, action_dim=4, state_dim=39, n_action_steps=4)
     cfg.train = dataclasses.replace(cfg.train, output_dir=f"outputs/metaworld_{head}", max_steps=6000)
-    cfg.data = DataConfig(suite="metaworld:" + ",".join(METAWORLD_TASKS), episodes_per_task=20, resolution=64,
-                          noise=0.2)  # fmt: skip
+    cfg.data = dataclasses.replace(cfg.data, suite="metaworld:" + ",".join(METAWORLD_TASKS), episodes_per_task=20,
+                                   noise=0.2, append_object_state=False)  # fmt: skip
     return cfg
 
 
