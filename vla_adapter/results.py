@@ -168,11 +168,12 @@ def compare(rows: list[dict]) -> list[str]:
 
 
 def reported_heads(cfg: MatrixConfig, out: Path) -> tuple:
-    """The heads the summary covers: the config's, then any other with episodes already in ``out`` (so
-    ``--heads l1`` updates l1's cells and keeps the rest of the table)."""
+    """The heads the summary covers: the config's and any other with episodes already in ``out`` (so
+    ``--heads l1`` updates l1's cells and keeps the rest of the table), in the registry's order whichever
+    subset ran (heads not registered in this process last, by name)."""
     found = {p.parent.name for s in cfg.suites for p in (out / s.name).glob(f"*/{EPISODES_FILE}")}
-    extra = [h for h in HEADS if h in found] + sorted(found - set(HEADS))
-    return tuple(cfg.heads) + tuple(h for h in extra if h not in cfg.heads)
+    wanted = set(cfg.heads) | found
+    return tuple(h for h in HEADS if h in wanted) + tuple(sorted(wanted - set(HEADS)))
 
 
 def collect_rows(cfg: MatrixConfig, out: Path) -> list[dict]:
