@@ -55,9 +55,11 @@ def test_tables_comparisons_and_plots(tmp_path):
     # a subset run (make eval HEADS=l1) rewrites the summary with the other heads' results kept, in the
     # registry's order whichever heads ran
     subset = write_results(dataclasses.replace(cfg, heads=("l1",)), tmp_path)
-    assert len(subset) == 9 and "| reach-v3 | 9/20 | 1/20 | 12/20 | 10/20 | 19/20 | 19/20 | 15/20 |" in (
-        tmp_path / "summary.md"
-    ).read_text()
+    assert (
+        len(subset) == 9
+        and "| reach-v3 | 9/20 | 1/20 | 12/20 | 10/20 | 19/20 | 19/20 | 15/20 |"
+        in (tmp_path / "summary.md").read_text()
+    )
     assert list(dict.fromkeys(r["head"] for r in subset)) == ["pi", "groot", "flow_inn", "l1"]
 
     rows = [{**r, "num_steps": 4} if r["head"] == "groot" and r["num_steps"] == 10 else r for r in rows]
