@@ -512,3 +512,46 @@ def test_the_cpu_default_heads_learn_a_function_of_the_state_fast(name):
     ratio = _state_problem_ratio(name, _small_cpu_options(name))
     print(f"{name}: sampled MSE / variance {ratio:.3f}")
     assert ratio < 0.4
+
+
+@pytest.mark.slow  # ~25 s on this machine
+def test_the_adapter_puts_one_step_chunks_closer_to_a_fixed_norm_target():
+    """A learning problem on which the adapter measurably matters: two-entry chunks of a fixed norm sqrt(H*A)
+    whose direction is a smooth function of the state (the data lie on a circle), flow_inn with its sphere at that
+    radius. After training, the same head's one-step chunk with its adapter (x_pre) is much closer to the target
+    than its own raw one-step estimate x_hat (no adapter at inference, no sphere projection): measured over seeds
+    0-2, MSE / variance 0.035-0.048 against 0.064-0.082. At the default r = 1 the adapter hurts here instead
+    (0.107-0.127 against 0.059-0.076: a volume-preserving INN cannot map a circle of radius sqrt(2) onto the unit
+    circle), which is why r = sqrt(H*A) is the setting to warm-start from."""
+    torch.set_num_threads(1)
+    h, a, s_dim = 2, 1, 6
+    radius = (h * a) ** 0.5
+    w = torch.randn(s_dim, h * a, generator=torch.Generator().manual_seed(1))
+
+    def target(s):
+        y = torch.sin(1.5 * s @ w / s_dim**0.5) + 0.1
+        return (radius * y / y.norm(dim=-1, keepdim=True)).view(-1, h, a)  # (B, H, A) on the circle
+
+    def feats(b, g=None):
+        return BackboneFeatures(torch.randn(b, 3, 6, 32, generator=g), torch.ones(b, 6, dtype=torch.bool))
+
+    torch.manual_seed(0)
+    net = make_head("flow_inn", action_dim=a, horizon=h, feature_dim=32, state_dim=s_dim,
+                    **{**_small_cpu_options("flow_inn"), "sphere_radius": radius})  # fmt: skip
+    opt = torch.optim.AdamW(net.parameters(), 1e-3)
+    for _ in range(600):
+        s = torch.randn(64, s_dim)
+        loss = net.compute_loss(feats(64), target(s), state=s)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    net.eval()
+    g = torch.Generator().manual_seed(123)
+    f, s, x0 = feats(512, g), torch.randn(512, s_dim, generator=g), torch.randn(512, h, a, generator=g)
+    with torch.no_grad():
+        adapted = net.sample_actions(f, state=s, num_steps=1, noise=x0)  # (B, H, A)
+        raw = net.integrate(x0, 1, net.encode(f, s))  # the same head's one-step estimate, no adapter
+    var = target(s).var().item()
+    err, raw_err = [((x - target(s)) ** 2).mean().item() / var for x in (adapted, raw)]
+    print(f"flow_inn@1 with its adapter {err:.4f}, without {raw_err:.4f} (MSE / variance)")
+    assert err < 0.07 and err < 0.8 * raw_err
