@@ -514,7 +514,7 @@ def test_the_cpu_default_heads_learn_a_function_of_the_state_fast(name):
     assert ratio < 0.4
 
 
-@pytest.mark.slow  # ~25 s on this machine
+@pytest.mark.slow  # ~22 s on this machine
 def test_the_adapter_puts_one_step_chunks_closer_to_a_fixed_norm_target():
     """A learning problem on which the adapter measurably matters: two-entry chunks of a fixed norm sqrt(H*A)
     whose direction is a smooth function of the state (the data lie on a circle), flow_inn with its sphere at that

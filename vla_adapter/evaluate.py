@@ -45,7 +45,7 @@ import numpy as np
 
 from vla_adapter import files
 from vla_adapter.envs import episode_seed, parse_suite, rollout
-from vla_adapter.fields import checked, non_negative, positive, validate
+from vla_adapter.fields import at_least_one, checked, non_negative, validate
 
 EPISODES_FILE = "episodes.jsonl"
 SETTINGS_FILE = "eval_settings.json"  # what every episode of an output folder shares: checkpoint digest, settings
@@ -257,7 +257,7 @@ class EvalConfig:
     """What an evaluation runs, besides the policy and the suite (``vla-adapter eval``'s flags)."""
 
     tasks: list[int] | None = None  # LIBERO task ids, or indices into the Meta-World list; None = all
-    episodes_per_task: int = checked(1, ">= 1", positive)  # per task and step count
+    episodes_per_task: int = checked(1, ">= 1", at_least_one)  # per task and step count
     # inference step counts (a repeated one runs once)
     steps: list[int] = checked(rule="positive integers", ok=lambda v: bool(v) and min(v) >= 1,
                                factory=lambda: [1, 2, 4, 10])  # fmt: skip

@@ -36,6 +36,10 @@ def non_negative(v) -> bool:
     return v >= 0
 
 
+def at_least_one(v) -> bool:  # counts that must be >= 1 (0.5 is refused, as a count should be)
+    return v >= 1
+
+
 @functools.cache
 def _hints(cls: type) -> dict:
     return get_type_hints(cls)  # each class's annotations resolved in its own module

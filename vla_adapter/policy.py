@@ -227,7 +227,7 @@ class VLAPolicy(nn.Module):
         obs: dict,
         num_steps: int | None = None,
         noise: torch.Tensor | None = None,  # (B, H, A): the head's initial noise
-        generator: torch.Generator | None = None,  # draws it where no noise is given (None: the global RNG)
+        generator: torch.Generator | None = None,  # draws it where none is given (on the policy's device; None: global)
         timing: dict | None = None,  # filled with backbone_ms / head_ms (synchronizing a GPU), when given
     ) -> torch.Tensor:
         """(B, H, A) in robot units: preprocess (processor, normalized state) -> backbone once, whatever
@@ -241,7 +241,8 @@ class VLAPolicy(nn.Module):
         t0 = clock()
         features = self.encode(obs)
         t1 = clock()
-        chunk = self.head.sample_actions(features, self._state(obs), num_steps, noise=noise, generator=generator)
+        drawn = {} if generator is None else {"generator": generator}  # (a user's head may not take one)
+        chunk = self.head.sample_actions(features, self._state(obs), num_steps, noise=noise, **drawn)
         chunk = snap(self.normalizer.unnormalize(self.config.action_key, chunk), self.config.action_values)
         if timing is not None:
             timing.update(backbone_ms=(t1 - t0) * 1e3, head_ms=(clock() - t1) * 1e3)

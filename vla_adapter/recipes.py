@@ -28,7 +28,7 @@ from vla_adapter import files
 from vla_adapter.config import PolicyConfig, coerce
 from vla_adapter.data.chunking import OBJECT_STATE
 from vla_adapter.data.chunking import state_keys as policy_state_keys
-from vla_adapter.fields import checked, choices, field_rule, non_negative, positive, validate
+from vla_adapter.fields import at_least_one, checked, choices, field_rule, non_negative, validate
 from vla_adapter.train import NonFiniteLoss, TrainConfig, TrainingError
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
@@ -41,7 +41,7 @@ class DataConfig:
     dataset: str = ""  # a LeRobot dataset folder or hub id; "" = the embedded default (generated on first use)
     suite: str = "libero_object"  # embedded default: what to generate ('libero_object' | 'metaworld:<task>,...')
     tasks: list[int] | None = None  # embedded default: task ids (None = every task of the suite)
-    episodes_per_task: int = checked(2, ">= 1", positive)  # embedded default: successful scripted episodes per task
+    episodes_per_task: int = checked(2, ">= 1", at_least_one)  # embedded default: successful scripted episodes per task
     # embedded default: camera images are resolution² (Meta-World: 0 = no camera)
     resolution: int = checked(64, ">= 0", non_negative)
     fast_render: bool = True  # embedded default: render without MSAA/shadows/reflections (~2x faster, pixels differ

@@ -16,7 +16,7 @@ from typing import Literal, get_args
 import torch
 from torch import nn
 
-from vla_adapter.fields import checked, positive
+from vla_adapter.fields import at_least_one, checked, positive
 from vla_adapter.heads.base import ActionHead, BackboneFeatures, HeadConfig, expand_action_mask
 
 TimeSchedule = Literal["uniform", "openpi_beta", "groot_beta"]  # training times, see sample_time
@@ -100,7 +100,7 @@ def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> 
 
 @dataclass
 class FlowHeadConfig(HeadConfig):
-    num_steps: int = checked(10, ">= 1", positive)  # default inference steps (sample_actions(num_steps=None))
+    num_steps: int = checked(10, ">= 1", at_least_one)  # default inference steps (sample_actions(num_steps=None))
     time_schedule: TimeSchedule = "uniform"  # training times
     time_beta_alpha: float = checked(1.5, "> 0", positive)  # Beta(alpha, beta) of the beta schedules
     time_beta_beta: float = checked(1.0, "> 0", positive)

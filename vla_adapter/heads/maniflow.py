@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import torch
 
-from vla_adapter.fields import checked, positive
+from vla_adapter.fields import at_least_one, checked
 from vla_adapter.heads.base import register_head
 from vla_adapter.heads.flow import TimeSchedule, interpolate, masked_mse, sample_time
 from vla_adapter.heads.meanflow import MeanFlowHead, MeanFlowHeadConfig
@@ -45,7 +45,7 @@ from vla_adapter.heads.meanflow import MeanFlowHead, MeanFlowHeadConfig
 class ManiFlowHeadConfig(MeanFlowHeadConfig):
     # share of training samples with the consistency target (ManiFlow's)
     consistency_fraction: float = checked(0.25, "in [0, 1]", lambda v: 0 <= v <= 1)
-    denoise_timesteps: int = checked(10, ">= 1", positive)  # consistency times t on the grid {0, 1/K, ..., (K-1)/K}
+    denoise_timesteps: int = checked(10, ">= 1", at_least_one)  # consistency times t on the grid {0, 1/K, ..., (K-1)/K}
     time_schedule: TimeSchedule = "openpi_beta"  # flow samples' times: s * Beta(1, 1.5), ManiFlow's beta schedule
     interval_fraction: float = 0.0  # MeanFlow's; not used here (the consistency share is consistency_fraction)
 
