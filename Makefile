@@ -36,7 +36,7 @@ HEADS_FLAG = $(if $(HEADS),--heads $(HEADS)) $(if $(SUITES),--suites $(SUITES))
 eval: install
 	$(VENV)/bin/vla-adapter eval-matrix --preset full $(HEADS_FLAG) $(ARGS)
 
-# A small Meta-World matrix (~10 min): eval/results/quick/.
+# A small Meta-World matrix (7 heads; 22 min measured with ARGS="--workers 1" beside another run): eval/results/quick/.
 eval-quick: install
 	$(VENV)/bin/vla-adapter eval-matrix --preset quick $(HEADS_FLAG) $(ARGS)
 
