@@ -461,6 +461,19 @@ def test_each_head_learns_a_conditional_problem(name):
     assert err < 0.1 * var
 
 
+def _train_on_states(net, target, feats, s_dim: int, steps: int, batch: int) -> None:
+    """AdamW at lr 1e-3 on random states s ~ N(0, I) (B, s_dim) with actions target(s) and noise features; then
+    eval mode."""
+    opt = torch.optim.AdamW(net.parameters(), 1e-3)
+    for _ in range(steps):
+        s = torch.randn(batch, s_dim)
+        loss = net.compute_loss(feats(batch), target(s), state=s)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    net.eval()
+
+
 def _state_problem_ratio(name: str, options: dict, steps: int = 1500) -> float:
     """Trains a head on actions that are a smooth function of a 22-d state (as the privileged-state LIBERO data
     are; the backbone features are noise) and returns its sampled MSE / target variance on new states."""
@@ -476,14 +489,7 @@ def _state_problem_ratio(name: str, options: dict, steps: int = 1500) -> float:
 
     torch.manual_seed(0)
     net = make_head(name, action_dim=a, horizon=h, feature_dim=32, state_dim=s_dim, **options)
-    opt = torch.optim.AdamW(net.parameters(), 1e-3)
-    for _ in range(steps):
-        s = torch.randn(32, s_dim)
-        loss = net.compute_loss(feats(32), target(s), state=s)["loss"]
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    net.eval()
+    _train_on_states(net, target, feats, s_dim, steps, batch=32)
     s = torch.randn(256, s_dim)
     with torch.no_grad():
         pred = net.sample_actions(feats(256), state=s)
@@ -538,14 +544,7 @@ def test_the_adapter_puts_one_step_chunks_closer_to_a_fixed_norm_target():
     torch.manual_seed(0)
     net = make_head("flow_inn", action_dim=a, horizon=h, feature_dim=32, state_dim=s_dim,
                     **{**_small_cpu_options("flow_inn"), "sphere_radius": radius})  # fmt: skip
-    opt = torch.optim.AdamW(net.parameters(), 1e-3)
-    for _ in range(600):
-        s = torch.randn(64, s_dim)
-        loss = net.compute_loss(feats(64), target(s), state=s)["loss"]
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    net.eval()
+    _train_on_states(net, target, feats, s_dim, 600, batch=64)
     g = torch.Generator().manual_seed(123)
     f, s, x0 = feats(512, g), torch.randn(512, s_dim, generator=g), torch.randn(512, h, a, generator=g)
     with torch.no_grad():
