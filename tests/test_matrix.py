@@ -196,6 +196,31 @@ def test_a_detour_suite_reports_the_sides_taken(tmp_path, monkeypatch):
     assert (out / "reach_around" / "modes.png").read_bytes()[:8] == PNG_MAGIC
 
 
+def test_held_out_meta_world_starts_and_another_benchmark_seed(tmp_path):
+    """A Meta-World suite evaluated where its demonstrations started is refused before training; evaluated on
+    another MT1 seed's positions (``eval_seed``, the multimodal preset: 50 of them) it shares none."""
+    from types import SimpleNamespace
+
+    from vla_adapter.data.generate import generate
+    from vla_adapter.data.lerobot import LeRobotDataset
+    from vla_adapter.matrix import check_held_out, evaluation_seed, recipe_config
+
+    generate("metaworld:reach-v3", 2, tmp_path / "d", resolution=0, progress=False)  # positions 0, 1 of seed 0
+    dataset = SimpleNamespace(ds=LeRobotDataset(tmp_path / "d"), image_keys=[])
+    # positions 0, 1, 2 (mod 50) of the demonstrations' seed
+    spec = SuiteSpec("mw", "metaworld", {"data.suite": "metaworld:reach-v3"}, eval_suite="metaworld:reach-v3",
+                     episodes_per_task=3, first_episode=50)  # fmt: skip
+    recipe = recipe_config(spec, "l1", tmp_path, 0)
+    with pytest.raises(ValueError, match=r"mw: the demonstrations of reach-v3 used starts \[0, 1\]"):
+        check_held_out(spec, dataset, recipe)
+    check_held_out(dataclasses.replace(spec, first_episode=2), dataset, recipe)
+    other = dataclasses.replace(spec, eval_seed=1)
+    check_held_out(other, dataset, recipe)
+    assert evaluation_seed(other, 0) == 1 and evaluation_seed(spec, 7) == 7
+    for s in preset("multimodal").suites:
+        assert (s.episodes_per_task, s.first_episode, evaluation_seed(s, 0)) == (50, 0, 1)
+
+
 def test_the_sides_table_says_whether_one_step_enters_the_column_more_than_the_default(tmp_path):
     """Entering the column is what averaging the sides does: the table gives each cell's entry rate with its
     Wilson interval, and each head at 1 step against its default (pi@10 here) in words."""

@@ -7,7 +7,8 @@
 For each suite of the preset: generate (or reuse) the scripted demonstrations, train (or reuse, or resume)
 one checkpoint per head with the suite's recipe preset, evaluate each checkpoint at every step count (a head
 whose steps change nothing, l1, at its one) on held-out starts (init states / positions from
-``first_episode`` on, past those the demonstrations used), then write into ``--out``:
+``first_episode`` on, past those the demonstrations used, or a suite's ``eval_seed``: the positions of another
+Meta-World benchmark seed), then write into ``--out``:
 
 - ``summary.md`` / ``summary.csv``: success with its 95% Wilson interval, latency per chunk, backbone share,
   per (suite, head, steps), and what the intervals allow one to say (the comparisons the paper makes);
@@ -51,6 +52,7 @@ class SuiteSpec:
     tasks: list | None = None  # the evaluator's task ids (None = all)
     episodes_per_task: int = 1
     first_episode: int = 25  # held out: the generator used starts 0.. (a few per task)
+    eval_seed: int | None = None  # the evaluator's seed (Meta-World: whose 50 MT1 positions); None = the matrix's
     max_steps: int | None = None  # per episode (None = the suite's own limit; tests shorten it)
 
 
@@ -96,15 +98,17 @@ def preset(name: str) -> MatrixConfig:
             ]
         )  # fmt: skip
     if name == "multimodal":  # make eval-multimodal: a task where averaging the demonstrated strategies fails
-        data = {"data.suite": "metaworld:reach-around-v3", "data.episodes_per_task": 20, "train.max_steps": 3000}
+        data = {"data.suite": "metaworld:reach-around-v3", "train.max_steps": 3000}
+        # 50 episodes per cell, all held out: the 50 positions of another MT1 seed than the demonstrations'
+        held_out = dict(eval_suite="metaworld:reach-around-v3", episodes_per_task=50, first_episode=0, eval_seed=1)
         return MatrixConfig(
             suites=[
-                # every start shown passing the column on the left and on the right: a head must pick a side
-                SuiteSpec("reach_around", "metaworld", {**data, "data.multimodal": True},
-                          eval_suite="metaworld:reach-around-v3", episodes_per_task=25),
-                # the control: always on the left, so a failure above is the modes', not the task's
-                SuiteSpec("reach_around_left", "metaworld", data, eval_suite="metaworld:reach-around-v3",
-                          episodes_per_task=25),
+                # 20 starts, each shown passing the column on the left and on the right: a head must pick a side
+                SuiteSpec("reach_around", "metaworld",
+                          {**data, "data.episodes_per_task": 40, "data.multimodal": True}, **held_out),
+                # the control: the same 20 starts, always on the left, so a failure above is the modes', not
+                # the task's
+                SuiteSpec("reach_around_left", "metaworld", {**data, "data.episodes_per_task": 20}, **held_out),
             ]
         )  # fmt: skip
     raise ValueError(f"unknown eval-matrix preset {name!r}; presets: full, quick, multimodal")
@@ -175,13 +179,19 @@ def _in_log(log: Path):
     return f
 
 
+def evaluation_seed(spec: SuiteSpec, seed: int) -> int:
+    """The seed ``spec`` is evaluated with: its own ``eval_seed``, else the matrix's."""
+    return seed if spec.eval_seed is None else spec.eval_seed
+
+
 def check_held_out(spec: SuiteSpec, dataset, recipe) -> None:
     """One line, before any training, when a demonstration started where the evaluation will (LIBERO init
     states, Meta-World positions mod 50 of the same benchmark seed): the matrix's episodes must be held out."""
     from vla_adapter.recipes import describe_data
 
     data = describe_data(dataset, recipe)
-    if spec.eval_suite.startswith("metaworld:") and data.get("generator_seed", 0) != recipe.policy.seed:
+    seed = evaluation_seed(spec, recipe.policy.seed)
+    if spec.eval_suite.startswith("metaworld:") and data.get("generator_seed", 0) != seed:
         return  # other MT1 positions altogether
     wrap = 50 if spec.eval_suite.startswith("metaworld:") else None
     starts = {i % wrap if wrap else i for i in range(spec.first_episode, spec.first_episode + spec.episodes_per_task)}
@@ -223,7 +233,8 @@ def eval_job(spec: SuiteSpec, head: str, checkpoint: str, steps: tuple, seed: in
     data = recipe_config(spec, head, Path("."), seed).data
     t0 = time.perf_counter()
     cfg = EvalConfig(
-        tasks=spec.tasks, episodes_per_task=spec.episodes_per_task, steps=list(steps), out_dir=out, seed=seed,
+        tasks=spec.tasks, episodes_per_task=spec.episodes_per_task, steps=list(steps), out_dir=out,
+        seed=evaluation_seed(spec, seed),
         first_episode=spec.first_episode, max_steps=spec.max_steps, resolution=data.resolution,
         fast_render=data.fast_render,
     )  # fmt: skip
@@ -339,11 +350,11 @@ def plot_detour_modes(cfg: MatrixConfig, out: Path) -> list[Path]:
                 continue
             if env is None:
                 data = recipe_config(s, h, Path("."), cfg.seed).data
-                env = MetaWorldEnv(tasks[0], seed=cfg.seed, resolution=data.resolution or None,
+                env = MetaWorldEnv(tasks[0], seed=evaluation_seed(s, cfg.seed), resolution=data.resolution or None,
                                    fast_render=data.fast_render)  # fmt: skip
             policy = VLAPolicy.from_pretrained(recs[0]["checkpoint"]).eval()
             for n in sorted({1, default_steps(h)} & set(head_steps(h, cfg.steps))):
-                panels[f"{h}@{n}"] = chunk_paths(policy, env, s.first_episode, n, seed=cfg.seed)
+                panels[f"{h}@{n}"] = chunk_paths(policy, env, s.first_episode, n, seed=evaluation_seed(s, cfg.seed))
         if panels:
             paths.append(plot_modes(panels, env, out / s.name / "modes.png"))
             env.close()

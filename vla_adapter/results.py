@@ -311,6 +311,7 @@ def write_results(cfg: MatrixConfig, out: Path) -> list[dict]:
         f"- {s.name}: recipe preset `{s.recipe}` {json.dumps(s.overrides)}; evaluated on `{s.eval_suite}`"
         f"{'' if s.tasks is None else f' tasks {s.tasks}'}, {s.episodes_per_task} episode(s) per task and step "
         f"count from start {s.first_episode}"
+        f"{'' if s.eval_seed is None else f' of the benchmark seed {s.eval_seed} (demonstrations: seed {cfg.seed})'}"
         for s in cfg.suites
     )
     comparisons = compare(rows)
