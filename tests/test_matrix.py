@@ -191,6 +191,7 @@ def test_a_detour_suite_reports_the_sides_taken(tmp_path, monkeypatch):
     run_matrix(MatrixConfig(suites=[spec], heads=("l1",), workers=1), out, runs="runs", progress=False)
     recs = [json.loads(x) for x in (out / "reach_around" / "l1" / EPISODES_FILE).read_text().splitlines()]
     assert len(recs) == 2 and all(r["side"] in ("left", "right", None) for r in recs)
+    assert [(r["seed"], r["episode"]) for r in recs] == [(1, 0), (1, 1)]  # MT1 seed 1's positions, from 0
     summary = (out / "summary.md").read_text()
     assert "## Sides taken (detour tasks)" in summary and "| reach_around | l1@1 |" in summary
     assert (out / "reach_around" / "modes.png").read_bytes()[:8] == PNG_MAGIC
@@ -219,6 +220,24 @@ def test_held_out_meta_world_starts_and_another_benchmark_seed(tmp_path):
     assert evaluation_seed(other, 0) == 1 and evaluation_seed(spec, 7) == 7
     for s in preset("multimodal").suites:
         assert (s.episodes_per_task, s.first_episode, evaluation_seed(s, 0)) == (50, 0, 1)
+
+
+def test_results_of_another_seed_in_the_output_folder_are_refused_before_training(tmp_path):
+    """The summary reports every head folder it finds: one evaluated with another seed (an older preset's) is
+    refused in one line before any data or training, whichever heads this run trains."""
+    spec = preset("multimodal").suites[0]
+    old = tmp_path / "out" / spec.name / "pi"
+    old.mkdir(parents=True)
+    (old / "eval_settings.json").write_text(json.dumps({"seed": 0, "max_steps": None}))
+    cfg = MatrixConfig(suites=[spec], heads=("l1",))
+    with pytest.raises(ValueError, match=r"reach_around/pi holds episodes of other settings \(seed 0 there, 1 now\)"):
+        run_matrix(cfg, tmp_path / "out", runs=tmp_path / "runs", progress=False)
+    assert not (tmp_path / "runs").exists() and sorted(p.name for p in (tmp_path / "out").rglob("*")) == [
+        "eval_settings.json", "pi", "reach_around"]  # fmt: skip
+    (old / "eval_settings.json").write_text(json.dumps({"seed": 1, "max_steps": None}))
+    from vla_adapter.matrix import check_result_folders
+
+    check_result_folders(cfg, tmp_path / "out")  # the same settings: reused
 
 
 def test_the_sides_table_says_whether_one_step_enters_the_column_more_than_the_default(tmp_path):

@@ -52,7 +52,7 @@ class SuiteSpec:
     tasks: list | None = None  # the evaluator's task ids (None = all)
     episodes_per_task: int = 1
     first_episode: int = 25  # held out: the generator used starts 0.. (a few per task)
-    eval_seed: int | None = None  # the evaluator's seed (Meta-World: whose 50 MT1 positions); None = the matrix's
+    eval_seed: int | None = None  # the evaluator's seed (heads' noise, Meta-World's MT1 positions); None: the matrix's
     max_steps: int | None = None  # per episode (None = the suite's own limit; tests shorten it)
 
 
@@ -201,6 +201,22 @@ def check_held_out(spec: SuiteSpec, dataset, recipe) -> None:
                              f"which the evaluation (from {spec.first_episode}) would reuse: not held out")  # fmt: skip
 
 
+def check_result_folders(cfg: MatrixConfig, out: Path) -> None:
+    """One line, before any training, when a head's folder in ``out`` (the summary reports every one it finds)
+    holds episodes evaluated with another seed or step limit than this preset's suite: an older preset's
+    results would be mixed into the tables, or its evaluation refused after hours of training."""
+    from vla_adapter.evaluate import SETTINGS_FILE as EVAL_SETTINGS
+
+    for s in cfg.suites:
+        want = {"seed": evaluation_seed(s, cfg.seed), "max_steps": s.max_steps}
+        for path in sorted((out / s.name).glob(f"*/{EVAL_SETTINGS}")):
+            old = files.read_json(path)
+            diff = [f"{k} {old.get(k)!r} there, {v!r} now" for k, v in want.items() if old.get(k) != v]
+            if diff:
+                raise ValueError(f"{path.parent} holds episodes of other settings ({'; '.join(diff)}): pass "
+                                 "another --out, or move it away")  # fmt: skip
+
+
 def train_job(spec: SuiteSpec, head: str, runs: str, seed: int, log: str) -> dict:
     """Trains (or reuses / resumes) one checkpoint; returns its policy folder and the wall time."""
     _in_log(Path(log))
@@ -262,6 +278,7 @@ def run_matrix(cfg: MatrixConfig, out: str | Path, runs: str | Path = "outputs/e
         parse_suite(s.eval_suite, s.tasks)
     for c in configs.values():
         check_run_folder(c)
+    check_result_folders(cfg, out)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
     for s in active:  # the demonstrations first, once per suite (the generator uses every core itself)
