@@ -1,7 +1,7 @@
 """``make eval``: the heads compared by inference step count, from a clean checkout, on this machine's CPUs.
 
-    vla-adapter eval-matrix --preset full     # make eval: Meta-World + libero_object (4 heads: 76 min on 2 cores)
-    vla-adapter eval-matrix --preset quick    # make eval-quick: a small Meta-World matrix (not re-timed at 1000 steps)
+    vla-adapter eval-matrix --preset full     # make eval: Meta-World + libero_object (7 heads: 117 min on 2 cores)
+    vla-adapter eval-matrix --preset quick    # make eval-quick: a small Meta-World matrix (7 heads: 22 min, 1 worker)
     vla-adapter eval-matrix --preset multimodal  # make eval-multimodal: reach-around-v3, two-strategy demos + control
 
 For each suite of the preset: generate (or reuse) the scripted demonstrations, train (or reuse, or resume)
