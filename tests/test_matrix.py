@@ -230,7 +230,7 @@ def test_results_of_another_seed_in_the_output_folder_are_refused_before_trainin
     old.mkdir(parents=True)
     (old / "eval_settings.json").write_text(json.dumps({"seed": 0, "max_steps": None}))
     cfg = MatrixConfig(suites=[spec], heads=("l1",))
-    with pytest.raises(ValueError, match=r"reach_around/pi holds episodes of other settings \(seed 0 there, 1 now\)"):
+    with pytest.raises(ValueError, match=r"reach_around/pi holds episodes of other settings \(seed 0 here, 1 now\)"):
         run_matrix(cfg, tmp_path / "out", runs=tmp_path / "runs", progress=False)
     assert not (tmp_path / "runs").exists() and sorted(p.name for p in (tmp_path / "out").rglob("*")) == [
         "eval_settings.json", "pi", "reach_around"]  # fmt: skip

@@ -149,17 +149,19 @@ def checkpoint_digest(ckpt: str | Path) -> str:
     return h.hexdigest()[:16]
 
 
+def settings_diff(old: dict, new: dict) -> str:
+    """The settings of ``new`` that ``old`` records otherwise, as "k old here, new now; ..." ("" when none)."""
+    return "; ".join(f"{k} {old.get(k)!r} here, {v!r} now" for k, v in new.items() if old.get(k) != v)
+
+
 def check_settings(out: Path, settings: dict) -> None:
     """One-line refusal when ``out`` holds episodes of another checkpoint or other settings (nothing written);
     else records the settings (first use of the folder)."""
     path = out / SETTINGS_FILE
     if path.is_file():
-        old = files.read_json(path)
-        diff = [f"{k} {old.get(k)!r} here, {v!r} now" for k, v in settings.items() if old.get(k) != v]
+        diff = settings_diff(files.read_json(path), settings)
         if diff:
-            raise ValueError(
-                f"{out} holds episodes of other settings ({'; '.join(diff)}); pass another --out, or delete it"
-            )
+            raise ValueError(f"{out} holds episodes of other settings ({diff}); pass another --out, or delete it")
         return
     if (out / EPISODES_FILE).is_file() and (out / EPISODES_FILE).stat().st_size:
         raise ValueError(

@@ -206,15 +206,15 @@ def check_result_folders(cfg: MatrixConfig, out: Path) -> None:
     holds episodes evaluated with another seed or step limit than this preset's suite: an older preset's
     results would be mixed into the tables, or its evaluation refused after hours of training."""
     from vla_adapter.evaluate import SETTINGS_FILE as EVAL_SETTINGS
+    from vla_adapter.evaluate import settings_diff
 
     for s in cfg.suites:
         want = {"seed": evaluation_seed(s, cfg.seed), "max_steps": s.max_steps}
         for path in sorted((out / s.name).glob(f"*/{EVAL_SETTINGS}")):
-            old = files.read_json(path)
-            diff = [f"{k} {old.get(k)!r} there, {v!r} now" for k, v in want.items() if old.get(k) != v]
+            diff = settings_diff(files.read_json(path), want)
             if diff:
-                raise ValueError(f"{path.parent} holds episodes of other settings ({'; '.join(diff)}): pass "
-                                 "another --out, or move it away")  # fmt: skip
+                raise ValueError(f"{path.parent} holds episodes of other settings ({diff}): pass another --out, "
+                                 "or move it away")  # fmt: skip
 
 
 def train_job(spec: SuiteSpec, head: str, runs: str, seed: int, log: str) -> dict:
