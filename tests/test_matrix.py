@@ -262,3 +262,24 @@ def test_the_sides_table_says_whether_one_step_enters_the_column_more_than_the_d
     recs = episodes(3, 25, 1) + episodes(1, 25, 10)
     (folder / EPISODES_FILE).write_text("".join(json.dumps(r) + "\n" for r in recs))
     assert "pi@1 entered the column in 3/25 episodes, pi@10 in 1/25: not distinguishable" in sides_taken(cfg, tmp_path)
+
+
+def test_the_sides_table_compares_every_head_at_one_step_with_pi_and_flow_inn_at_one_step(tmp_path):
+    """Which heads keep the sides apart at one step: each head@1's entries against pi@1's (the mean-chunk estimate)
+    and against flow_inn@1's, with the direction when the intervals separate them."""
+    cfg = MatrixConfig(suites=[SuiteSpec("reach_around", "metaworld", {}, eval_suite="metaworld:reach-around-v3")],
+                       heads=("pi", "flow_inn", "meanflow"))  # fmt: skip
+    for head, entered in [("pi", 12), ("flow_inn", 9), ("meanflow", 2)]:
+        folder = tmp_path / "reach_around" / head
+        folder.mkdir(parents=True)
+        recs = [{"suite": "metaworld:reach-around-v3", "task": "reach-around-v3", "episode": i, "seed": 1,
+                 "num_steps": 1, "success": i >= entered, "entered": i < entered,
+                 "side": None if i < entered else "right"} for i in range(25)]  # fmt: skip
+        (folder / EPISODES_FILE).write_text("".join(json.dumps(r) + "\n" for r in recs))
+    table = sides_taken(cfg, tmp_path)
+    # Wilson 2/25: [2.2, 25.0], 9/25: [20.2, 55.5], 12/25: [30.0, 66.5]
+    assert ("meanflow@1 entered the column in 2/25 episodes, pi@1 in 12/25: lower, and the 95% intervals do not "
+            "overlap") in table  # fmt: skip
+    assert "flow_inn@1 entered the column in 9/25 episodes, pi@1 in 12/25: not distinguishable" in table
+    assert "meanflow@1 entered the column in 2/25 episodes, flow_inn@1 in 9/25: not distinguishable" in table
+    assert "pi@1 entered the column in 12/25 episodes, flow_inn@1" not in table  # each pair once

@@ -213,8 +213,9 @@ def sides_taken(cfg: MatrixConfig, out: Path) -> str:
     on the right, that entered it, and that failed otherwise (time out). A head that keeps the demonstrated modes
     apart passes on both sides (when both were demonstrated) and never enters; one that averages them goes
     straight through. '' when no episode records a side."""
-    lines, verdicts = [], []
+    lines, verdicts, one_step = [], [], []
     for s in cfg.suites:
+        at_one = {}  # head -> its 1-step (entered, episodes, interval)
         for h in reported_heads(cfg, out):
             cells: dict[int, list] = {}
             for r in read_episodes(out / s.name / h):
@@ -236,6 +237,17 @@ def sides_taken(cfg: MatrixConfig, out: Path) -> str:
                 verdict = interval_verdict((la, ha), (lb, hb))
                 verdicts.append(f"- {s.name}: {h}@1 entered the column in {ea}/{na} episodes, {h}@{n_ref} in "
                                 f"{eb}/{nb}: {verdict}")  # fmt: skip
+            if 1 in entries:
+                at_one[h] = entries[1]
+        for ref in ("pi", "flow_inn"):  # plain flow matching's one Euler step (the mean chunk), and the paper's head
+            if ref not in at_one:
+                continue
+            eb, nb, ib = at_one[ref]
+            for h, (ea, na, ia) in at_one.items():
+                if h != ref and not (ref == "flow_inn" and h == "pi"):
+                    verdict = interval_verdict(ia, ib, ea / na > eb / nb)
+                    one_step.append(f"- {s.name}: {h}@1 entered the column in {ea}/{na} episodes, {ref}@1 in "
+                                    f"{eb}/{nb}: {verdict}")  # fmt: skip
     if not lines:
         return ""
     head = ("\n## Sides taken (detour tasks)\n\n| suite | head@steps | succeeded on the left | on the right | "
@@ -243,6 +255,10 @@ def sides_taken(cfg: MatrixConfig, out: Path) -> str:
             "|---|---|---:|---:|---:|---:|---:|---:|\n")  # fmt: skip
     tail = ("\nEntering the column is what averaging the two sides does; each head at 1 step against its default:\n\n"
             + "\n".join(verdicts) + "\n") if verdicts else ""  # fmt: skip
+    if one_step:
+        tail += ("\nWhich heads keep the sides apart at one step: each head@1 against pi@1 (plain flow matching's "
+                 "one Euler step, an estimate of the mean chunk), then against flow_inn@1:\n\n"
+                 + "\n".join(one_step) + "\n")  # fmt: skip
     return head + "\n".join(lines) + "\n" + tail
 
 
