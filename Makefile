@@ -42,7 +42,8 @@ eval-quick: install
 	$(VENV)/bin/vla-adapter eval-matrix --preset quick $(HEADS_FLAG) $(ARGS)
 
 # Two-strategy demonstrations (metaworld:reach-around-v3, the column passed left or right) against one-strategy
-# ones: which heads keep the modes apart at each step count. eval/results/multimodal/.
+# ones: which heads keep the modes apart at each step count (7 heads, 2 suites, 50 episodes per cell: about an hour,
+# estimated from its job times). eval/results/multimodal/.
 eval-multimodal: install
 	$(VENV)/bin/vla-adapter eval-matrix --preset multimodal $(HEADS_FLAG) $(ARGS)
 

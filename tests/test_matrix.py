@@ -262,6 +262,9 @@ def test_the_sides_table_says_whether_one_step_enters_the_column_more_than_the_d
     recs = episodes(3, 25, 1) + episodes(1, 25, 10)
     (folder / EPISODES_FILE).write_text("".join(json.dumps(r) + "\n" for r in recs))
     assert "pi@1 entered the column in 3/25 episodes, pi@10 in 1/25: not distinguishable" in sides_taken(cfg, tmp_path)
+    cfg.heads = ("flow_inn",)  # a one-step head: against its most steps
+    (tmp_path / "reach_around" / "pi").rename(tmp_path / "reach_around" / "flow_inn")
+    assert "flow_inn@1 entered the column in 3/25 episodes, flow_inn@10 in 1/25: not" in sides_taken(cfg, tmp_path)
 
 
 def test_the_sides_table_compares_every_head_at_one_step_with_pi_and_flow_inn_at_one_step(tmp_path):

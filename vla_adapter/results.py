@@ -232,6 +232,8 @@ def sides_taken(cfg: MatrixConfig, out: Path) -> str:
                 lines.append(f"| {s.name} | {h}@{n} | {left} | {len(won) - left} | {entered} | "
                              f"{100 * lo:.0f}-{100 * hi:.0f}% | {other} | {len(rs)} |")  # fmt: skip
             n_ref = default_steps(h)
+            if n_ref == 1 and entries:  # a one-step head: against its most steps
+                n_ref = max(entries)
             if n_ref not in (None, 1) and 1 in entries and n_ref in entries:  # averaging shows at 1 step
                 (ea, na, (la, ha)), (eb, nb, (lb, hb)) = entries[1], entries[n_ref]
                 verdict = interval_verdict((la, ha), (lb, hb))
@@ -253,7 +255,8 @@ def sides_taken(cfg: MatrixConfig, out: Path) -> str:
     head = ("\n## Sides taken (detour tasks)\n\n| suite | head@steps | succeeded on the left | on the right | "
             "entered the column | entered, 95% interval | other failures | episodes |\n"
             "|---|---|---:|---:|---:|---:|---:|---:|\n")  # fmt: skip
-    tail = ("\nEntering the column is what averaging the two sides does; each head at 1 step against its default:\n\n"
+    tail = ("\nEntering the column is what averaging the two sides does; each head at 1 step against its default (a "
+             "one-step head: against its most steps):\n\n"
             + "\n".join(verdicts) + "\n") if verdicts else ""  # fmt: skip
     if one_step:
         tail += ("\nWhich heads keep the sides apart at one step: each head@1 against pi@1 (plain flow matching's "
