@@ -271,8 +271,8 @@ def test_the_sides_table_compares_every_head_at_one_step_with_pi_and_flow_inn_at
     """Which heads keep the sides apart at one step: each head@1's entries against pi@1's (the mean-chunk estimate)
     and against flow_inn@1's, with the direction when the intervals separate them."""
     cfg = MatrixConfig(suites=[SuiteSpec("reach_around", "metaworld", {}, eval_suite="metaworld:reach-around-v3")],
-                       heads=("pi", "flow_inn", "meanflow"))  # fmt: skip
-    for head, entered in [("pi", 12), ("flow_inn", 9), ("meanflow", 2)]:
+                       heads=("pi", "groot", "flow_inn", "meanflow"))  # fmt: skip
+    for head, entered in [("pi", 12), ("groot", 24), ("flow_inn", 9), ("meanflow", 2)]:
         folder = tmp_path / "reach_around" / head
         folder.mkdir(parents=True)
         recs = [{"suite": "metaworld:reach-around-v3", "task": "reach-around-v3", "episode": i, "seed": 1,
@@ -280,9 +280,10 @@ def test_the_sides_table_compares_every_head_at_one_step_with_pi_and_flow_inn_at
                  "side": None if i < entered else "right"} for i in range(25)]  # fmt: skip
         (folder / EPISODES_FILE).write_text("".join(json.dumps(r) + "\n" for r in recs))
     table = sides_taken(cfg, tmp_path)
-    # Wilson 2/25: [2.2, 25.0], 9/25: [20.2, 55.5], 12/25: [30.0, 66.5]
+    # Wilson 2/25: [2.2, 25.0], 9/25: [20.2, 55.5], 12/25: [30.0, 66.5], 24/25: [80.5, 99.3]
     assert ("meanflow@1 entered the column in 2/25 episodes, pi@1 in 12/25: lower, and the 95% intervals do not "
             "overlap") in table  # fmt: skip
     assert "flow_inn@1 entered the column in 9/25 episodes, pi@1 in 12/25: not distinguishable" in table
+    assert "groot@1 entered the column in 24/25 episodes, pi@1 in 12/25: higher, and the 95% intervals" in table
     assert "meanflow@1 entered the column in 2/25 episodes, flow_inn@1 in 9/25: not distinguishable" in table
     assert "pi@1 entered the column in 12/25 episodes, flow_inn@1" not in table  # each pair once

@@ -212,7 +212,8 @@ def sides_taken(cfg: MatrixConfig, out: Path) -> str:
     """Detour tasks (reach-around-v3): per head@steps, the episodes that succeeded passing the column on the left /
     on the right, that entered it, and that failed otherwise (time out). A head that keeps the demonstrated modes
     apart passes on both sides (when both were demonstrated) and never enters; one that averages them goes
-    straight through. '' when no episode records a side."""
+    straight through. Then, in words, each head's 1-step entries against its default's (a one-step head: its most
+    steps'), and against pi@1's and flow_inn@1's. '' when no episode records a side."""
     lines, verdicts, one_step = [], [], []
     for s in cfg.suites:
         at_one = {}  # head -> its 1-step (entered, episodes, interval)
