@@ -115,9 +115,15 @@ def test_tiny_matrix_end_to_end_and_reuse(tmp_path, capsys, monkeypatch):
     assert (out / "logs" / "train_mw_groot.log").read_text().count("final loss") == 1
     assert (out / "success_vs_steps.png").read_bytes()[:8] == PNG_MAGIC
 
-    # a rerun reuses the finished checkpoints and episodes: nothing is trained or evaluated again
+    # a rerun reuses the finished checkpoints and episodes: nothing is trained or evaluated again, and the manifest
+    # keeps the times of the run that did the work (not the seconds it took to find it done)
     run_matrix(cfg, out, runs=runs, progress=False)
     assert len((out / "mw" / "pi" / EPISODES_FILE).read_text().splitlines()) == 2
+    again = json.loads((out / "matrix.json").read_text())
+    assert again["reused"] == sorted(f"{kind}/mw/{h}" for kind in ("train", "eval") for h in cfg.heads)
+    assert again["jobs"] == manifest["jobs"] and len(again["earlier_runs"]) == 1
+    assert {k: v for k, v in again["wall_s"].items() if k.startswith(("train/", "eval/"))} == {
+        k: v for k, v in manifest["wall_s"].items() if k.startswith(("train/", "eval/"))}  # fmt: skip
     log = (out / "logs" / "train_mw_groot.log").read_text()
     assert log.count("final loss") == 1 and log.count("already trained to step 2") == 1
     assert "failed" not in capsys.readouterr().out

@@ -232,11 +232,13 @@ def train_job(spec: SuiteSpec, head: str, runs: str, seed: int, log: str) -> dic
     settings.parent.mkdir(parents=True, exist_ok=True)
     settings.write_text(json.dumps(run_settings(cfg), indent=2) + "\n")
     root = Path(cfg.train.output_dir) / "checkpoints"
-    if root.is_dir() and ckpt.latest_checkpoint(root) is not None:
+    latest = ckpt.latest_checkpoint(root) if root.is_dir() else None
+    if latest is not None:
         apply_override(cfg, "train.resume", True)  # finished: returns at once; interrupted: continues
     t0 = time.perf_counter()
     last = run(cfg)
-    return {"checkpoint": str(Path(last) / "policy"), "train_s": round(time.perf_counter() - t0, 1)}
+    return {"checkpoint": str(Path(last) / "policy"), "train_s": round(time.perf_counter() - t0, 1),
+            "reused": latest is not None and Path(last).resolve() == latest.resolve()}  # fmt: skip
 
 
 def eval_job(spec: SuiteSpec, head: str, checkpoint: str, steps: tuple, seed: int, out: str, log: str) -> dict:
@@ -244,7 +246,7 @@ def eval_job(spec: SuiteSpec, head: str, checkpoint: str, steps: tuple, seed: in
     import torch
 
     torch.set_num_threads(1)
-    from vla_adapter.evaluate import EvalConfig, evaluate
+    from vla_adapter.evaluate import EvalConfig, evaluate, read_episodes
 
     data = recipe_config(spec, head, Path("."), seed).data
     t0 = time.perf_counter()
@@ -254,8 +256,9 @@ def eval_job(spec: SuiteSpec, head: str, checkpoint: str, steps: tuple, seed: in
         first_episode=spec.first_episode, max_steps=spec.max_steps, resolution=data.resolution,
         fast_render=data.fast_render,
     )  # fmt: skip
+    before = len(read_episodes(out))
     recs = evaluate(checkpoint, spec.eval_suite, cfg)
-    return {"episodes": len(recs), "eval_s": round(time.perf_counter() - t0, 1)}
+    return {"episodes": len(recs), "eval_s": round(time.perf_counter() - t0, 1), "reused": before == len(recs)}
 
 
 # ---------------------------------------------------------------- the matrix
@@ -292,6 +295,7 @@ def run_matrix(cfg: MatrixConfig, out: str | Path, runs: str | Path = "outputs/e
     ctx = multiprocessing.get_context("spawn")
     bar = tqdm(total=2 * len(configs), desc="eval matrix", unit="job", disable=not progress)
     results: dict = {}
+    reused: list[str] = []  # jobs that found their work done: the manifest keeps the times of the run that did it
     # Our own queue, not the pool's: a finished training's evaluation goes first, so results of the first
     # suite come while the next one trains.
     queue = [("train", s, h) for s in active for h in cfg.heads]
@@ -320,8 +324,12 @@ def run_matrix(cfg: MatrixConfig, out: str | Path, runs: str | Path = "outputs/e
                         results.setdefault((s.name, h), {})[f"{kind}_error"] = f"{type(e).__name__}: {e}"
                         bar.update(2 if kind == "train" else 1)
                         continue
+                    if res.pop("reused", False):
+                        reused.append(f"{kind}/{s.name}/{h}")
+                        res.pop(f"{kind}_s")
+                    else:
+                        timings[f"{kind}/{s.name}/{h}"] = res[f"{kind}_s"]
                     results.setdefault((s.name, h), {}).update(res)
-                    timings[f"{kind}/{s.name}/{h}"] = res[f"{kind}_s"]
                     if kind == "train":
                         queue.insert(0, ("eval", s, h))
                     bar.update(1)
@@ -334,7 +342,7 @@ def run_matrix(cfg: MatrixConfig, out: str | Path, runs: str | Path = "outputs/e
     bar.close()
     timings["total"] = round(time.perf_counter() - start, 1)
     rows = write_results(cfg, out)
-    write_manifest(cfg, out, runs, results, timings)
+    write_manifest(cfg, out, runs, results, timings, reused)
     try:
         plot_detour_modes(cfg, out)
     except Exception as e:  # noqa: BLE001 - a figure; the results above are written
@@ -378,7 +386,10 @@ def plot_detour_modes(cfg: MatrixConfig, out: Path) -> list[Path]:
     return paths
 
 
-def write_manifest(cfg: MatrixConfig, out: Path, runs: Path, results: dict, timings: dict) -> None:
+def write_manifest(cfg: MatrixConfig, out: Path, runs: Path, results: dict, timings: dict, reused=()) -> None:
+    """matrix.json. A subset run (--heads / --suites), or one that reused finished jobs (``reused``: their
+    "train/<suite>/<head>" keys), keeps the earlier manifest's other jobs and times, and says when that run
+    finished."""
     import torch
 
     from vla_adapter import __version__
@@ -390,9 +401,10 @@ def write_manifest(cfg: MatrixConfig, out: Path, runs: Path, results: dict, timi
     }
     path = out / "matrix.json"
     earlier = json.loads(path.read_text()) if path.is_file() else {}
-    if earlier and (cfg.run_suites is not None or set(cfg.heads) != set(registered_heads())):
-        # a subset run (--heads / --suites): the other cells' jobs and times stay, with when they ran
-        jobs = {**earlier.get("jobs", {}), **jobs}
+    if earlier and (reused or cfg.run_suites is not None or set(cfg.heads) != set(registered_heads())):
+        # the other cells' (and the reused jobs') times stay, with when they ran
+        old_jobs, kept = earlier.get("jobs", {}), {k.split("/", 1)[1] for k in reused}
+        jobs = {**old_jobs, **{k: {**old_jobs.get(k, {}), **v} if k in kept else v for k, v in jobs.items()}}
         old = {k: v for k, v in earlier.get("wall_s", {}).items() if k != "total" and k not in timings}
         runs_before = earlier.get("earlier_runs", []) + [
             {"finished": earlier.get("finished"), "total_s": earlier.get("wall_s", {}).get("total")}
@@ -406,6 +418,7 @@ def write_manifest(cfg: MatrixConfig, out: Path, runs: Path, results: dict, timi
         "jobs": jobs,
         "wall_s": timings,
         "earlier_runs": runs_before,
+        "reused": sorted(reused),
         "versions": {"vla_adapter": __version__, "torch": torch.__version__, "python": platform.python_version()},
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(terse=True)},
         "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
