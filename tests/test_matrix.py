@@ -179,6 +179,38 @@ def test_a_subset_run_keeps_the_other_suites_jobs_in_the_manifest(tmp_path):
     assert set(m["jobs"]) == {"metaworld/l1"} and m["earlier_runs"] == []
 
 
+def test_a_rerun_keeps_the_times_of_the_jobs_it_reused_and_no_old_error(tmp_path):
+    """A job the rerun found done keeps the earlier run's time (its other kind, rerun now, gets the new one and no
+    old error); a job that failed now keeps no old time."""
+    full = preset("full")
+    write_manifest(
+        full,
+        tmp_path,
+        tmp_path / "runs",
+        {
+            ("metaworld", "pi"): {"train_s": 5.0, "eval_error": "RuntimeError: x"},
+            ("metaworld", "l1"): {"train_s": 2.0, "episodes": 4, "eval_s": 3.0},
+        },
+        {"train/metaworld/pi": 5.0, "train/metaworld/l1": 2.0, "eval/metaworld/l1": 3.0, "total": 9.0},
+    )
+    write_manifest(
+        full,
+        tmp_path,
+        tmp_path / "runs",
+        {
+            ("metaworld", "pi"): {"checkpoint": "c", "episodes": 4, "eval_s": 6.0},
+            ("metaworld", "l1"): {"checkpoint": "d", "eval_error": "RuntimeError: y"},
+        },
+        {"eval/metaworld/pi": 6.0, "total": 7.0},
+        reused=["train/metaworld/pi", "train/metaworld/l1"],
+    )
+    m = json.loads((tmp_path / "matrix.json").read_text())
+    assert m["jobs"]["metaworld/pi"] == {"train_s": 5.0, "checkpoint": "c", "episodes": 4, "eval_s": 6.0}
+    assert m["jobs"]["metaworld/l1"] == {"train_s": 2.0, "checkpoint": "d", "eval_error": "RuntimeError: y"}
+    assert m["wall_s"] == {"train/metaworld/pi": 5.0, "train/metaworld/l1": 2.0, "eval/metaworld/pi": 6.0, "total": 7.0}
+    assert m["reused"] == ["train/metaworld/l1", "train/metaworld/pi"] and len(m["earlier_runs"]) == 1
+
+
 @pytest.mark.slow
 def test_a_detour_suite_reports_the_sides_taken(tmp_path, monkeypatch):
     """The multimodal preset's suites train on reach-around-v3 demonstrations of both sides; the summary counts

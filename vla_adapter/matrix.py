@@ -235,10 +235,11 @@ def train_job(spec: SuiteSpec, head: str, runs: str, seed: int, log: str) -> dic
     latest = ckpt.latest_checkpoint(root) if root.is_dir() else None
     if latest is not None:
         apply_override(cfg, "train.resume", True)  # finished: returns at once; interrupted: continues
+    finished = (latest is not None and ckpt.damage(latest) is None
+                and files.read_json(latest / "state.json").get("step", 0) >= cfg.train.max_steps)  # fmt: skip
     t0 = time.perf_counter()
     last = run(cfg)
-    return {"checkpoint": str(Path(last) / "policy"), "train_s": round(time.perf_counter() - t0, 1),
-            "reused": latest is not None and Path(last).resolve() == latest.resolve()}  # fmt: skip
+    return {"checkpoint": str(Path(last) / "policy"), "train_s": round(time.perf_counter() - t0, 1), "reused": finished}
 
 
 def eval_job(spec: SuiteSpec, head: str, checkpoint: str, steps: tuple, seed: int, out: str, log: str) -> dict:
@@ -256,9 +257,10 @@ def eval_job(spec: SuiteSpec, head: str, checkpoint: str, steps: tuple, seed: in
         first_episode=spec.first_episode, max_steps=spec.max_steps, resolution=data.resolution,
         fast_render=data.fast_render,
     )  # fmt: skip
-    before = len(read_episodes(out))
-    recs = evaluate(checkpoint, spec.eval_suite, cfg)
-    return {"episodes": len(recs), "eval_s": round(time.perf_counter() - t0, 1), "reused": before == len(recs)}
+    before = read_episodes(out)
+    recs = evaluate(checkpoint, spec.eval_suite, cfg)  # a retried episode's record replaces the old one
+    reused = bool(before) and recs == before
+    return {"episodes": len(recs), "eval_s": round(time.perf_counter() - t0, 1), "reused": reused}
 
 
 # ---------------------------------------------------------------- the matrix
@@ -402,10 +404,15 @@ def write_manifest(cfg: MatrixConfig, out: Path, runs: Path, results: dict, timi
     path = out / "matrix.json"
     earlier = json.loads(path.read_text()) if path.is_file() else {}
     if earlier and (reused or cfg.run_suites is not None or set(cfg.heads) != set(registered_heads())):
-        # the other cells' (and the reused jobs') times stay, with when they ran
-        old_jobs, kept = earlier.get("jobs", {}), {k.split("/", 1)[1] for k in reused}
-        jobs = {**old_jobs, **{k: {**old_jobs.get(k, {}), **v} if k in kept else v for k, v in jobs.items()}}
-        old = {k: v for k, v in earlier.get("wall_s", {}).items() if k != "total" and k not in timings}
+        # the other cells' times stay, and a reused job's (never an old error), with when they ran
+        old_jobs = earlier.get("jobs", {})
+        failed = {f"{kind}/{cell}" for cell, r in jobs.items() for kind in ("train", "eval") if f"{kind}_error" in r}
+        for key in reused:
+            kind, cell = key.split("/", 1)
+            kept = ("train_s",) if kind == "train" else ("eval_s", "episodes")
+            jobs[cell] = {**{k: old_jobs[cell][k] for k in kept if k in old_jobs.get(cell, {})}, **jobs[cell]}
+        jobs = {**old_jobs, **jobs}
+        old = {k: v for k, v in earlier.get("wall_s", {}).items() if k != "total" and k not in {*timings, *failed}}
         runs_before = earlier.get("earlier_runs", []) + [
             {"finished": earlier.get("finished"), "total_s": earlier.get("wall_s", {}).get("total")}
         ]
