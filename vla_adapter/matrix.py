@@ -390,8 +390,8 @@ def plot_detour_modes(cfg: MatrixConfig, out: Path) -> list[Path]:
 
 def write_manifest(cfg: MatrixConfig, out: Path, runs: Path, results: dict, timings: dict, reused=()) -> None:
     """matrix.json. A subset run (--heads / --suites), or one that reused finished jobs (``reused``: their
-    "train/<suite>/<head>" keys), keeps the earlier manifest's other jobs and times, and says when that run
-    finished."""
+    "<train|eval>/<suite>/<head>" keys), keeps the earlier manifest's other jobs and times, and says when that
+    run finished."""
     import torch
 
     from vla_adapter import __version__

@@ -208,6 +208,13 @@ def per_task(cfg: MatrixConfig, out: Path) -> str:
     return "\n".join(parts)
 
 
+def _entries_line(suite: str, a: str, cell_a: tuple, b: str, cell_b: tuple, direction: bool = False) -> str:
+    """One verdict on two cells' entries into the column, each ``(entered, episodes, interval)``."""
+    (ea, na, ia), (eb, nb, ib) = cell_a, cell_b
+    verdict = interval_verdict(ia, ib, ea / na > eb / nb if direction else None)
+    return f"- {suite}: {a} entered the column in {ea}/{na} episodes, {b} in {eb}/{nb}: {verdict}"
+
+
 def sides_taken(cfg: MatrixConfig, out: Path) -> str:
     """Detour tasks (reach-around-v3): per head@steps, the episodes that succeeded passing the column on the left /
     on the right, that entered it, and that failed otherwise (time out). A head that keeps the demonstrated modes
@@ -236,21 +243,15 @@ def sides_taken(cfg: MatrixConfig, out: Path) -> str:
             if n_ref == 1 and entries:  # a one-step head: against its most steps
                 n_ref = max(entries)
             if n_ref not in (None, 1) and 1 in entries and n_ref in entries:  # averaging shows at 1 step
-                (ea, na, (la, ha)), (eb, nb, (lb, hb)) = entries[1], entries[n_ref]
-                verdict = interval_verdict((la, ha), (lb, hb))
-                verdicts.append(f"- {s.name}: {h}@1 entered the column in {ea}/{na} episodes, {h}@{n_ref} in "
-                                f"{eb}/{nb}: {verdict}")  # fmt: skip
+                verdicts.append(_entries_line(s.name, f"{h}@1", entries[1], f"{h}@{n_ref}", entries[n_ref]))
             if 1 in entries:
                 at_one[h] = entries[1]
         for ref in ("pi", "flow_inn"):  # plain flow matching's one Euler step (the mean chunk), and the paper's head
             if ref not in at_one:
                 continue
-            eb, nb, ib = at_one[ref]
-            for h, (ea, na, ia) in at_one.items():
+            for h, cell in at_one.items():
                 if h != ref and not (ref == "flow_inn" and h == "pi"):
-                    verdict = interval_verdict(ia, ib, ea / na > eb / nb)
-                    one_step.append(f"- {s.name}: {h}@1 entered the column in {ea}/{na} episodes, {ref}@1 in "
-                                    f"{eb}/{nb}: {verdict}")  # fmt: skip
+                    one_step.append(_entries_line(s.name, f"{h}@1", cell, f"{ref}@1", at_one[ref], direction=True))
     if not lines:
         return ""
     head = ("\n## Sides taken (detour tasks)\n\n| suite | head@steps | succeeded on the left | on the right | "
